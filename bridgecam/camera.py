@@ -1,0 +1,172 @@
+"""Tilted-sensor (Scheimpflug) pinhole camera, exactly OpenCV's 14-coefficient model (METHOD.md §1).
+
+Axes: x right, y down, z forward (depth). Pixel centres sit at integer coordinates (OpenCV convention).
+World points are in metres; camera poses follow OpenCV: ``X_cam = R_cam_from_world @ X_world + t``.
+The sensor tilt about the vertical axis is ``tau_y``; ``tilt_direction == "right"`` means ``tau_y = +alpha``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+F64 = NDArray[np.float64]
+
+
+def tilt_matrix(tau_x_rad: float, tau_y_rad: float) -> F64:
+    """OpenCV's ``computeTiltProjectionMatrix``: ``matProjZ @ R_y(tau_y) @ R_x(tau_x)`` (3x3)."""
+    cx, sx = np.cos(tau_x_rad), np.sin(tau_x_rad)
+    cy, sy = np.cos(tau_y_rad), np.sin(tau_y_rad)
+    rot_x = np.array([[1.0, 0.0, 0.0], [0.0, cx, sx], [0.0, -sx, cx]])
+    rot_y = np.array([[cy, 0.0, -sy], [0.0, 1.0, 0.0], [sy, 0.0, cy]])
+    rot = rot_y @ rot_x
+    proj_z = np.array([[rot[2, 2], 0.0, -rot[0, 2]], [0.0, rot[2, 2], -rot[1, 2]], [0.0, 0.0, 1.0]])
+    return proj_z @ rot
+
+
+@dataclass(frozen=True)
+class CameraModel:
+    """Intrinsics ``K`` (3x3, px), 14 distortion coefficients and the image size.
+
+    ``dist`` is ``(k1,k2,p1,p2,k3,k4,k5,k6,s1,s2,s3,s4,tau_x,tau_y)``, tau in radians.
+    """
+
+    K: F64
+    dist: F64
+    width_px: int
+    height_px: int
+    _tilt: F64 = field(init=False, repr=False, compare=False)
+    _tilt_inv: F64 = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        K = np.asarray(self.K, dtype=np.float64).reshape(3, 3)
+        dist = np.zeros(14, dtype=np.float64)
+        d = np.asarray(self.dist, dtype=np.float64).ravel()
+        dist[: d.size] = d
+        object.__setattr__(self, "K", K)
+        object.__setattr__(self, "dist", dist)
+        tilt = tilt_matrix(dist[12], dist[13])
+        object.__setattr__(self, "_tilt", tilt)
+        object.__setattr__(self, "_tilt_inv", np.linalg.inv(tilt))
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_physical(
+        cls,
+        focal_length_mm: float,
+        pixel_pitch_um: float,
+        width_px: int,
+        height_px: int,
+        tilt_deg: float = 0.0,
+        tilt_direction: str = "right",
+    ) -> CameraModel:
+        """Ideal camera: principal point at the image centre, square pixels, only the sensor tilt."""
+        f_px = focal_length_mm / (pixel_pitch_um * 1e-3)
+        K = np.array([[f_px, 0.0, (width_px - 1) / 2.0], [0.0, f_px, (height_px - 1) / 2.0], [0.0, 0.0, 1.0]])
+        dist = np.zeros(14)
+        dist[13] = np.deg2rad(tilt_deg) * (1.0 if tilt_direction == "right" else -1.0)
+        return cls(K=K, dist=dist, width_px=width_px, height_px=height_px)
+
+    def with_tilt(self, tilt_deg: float, tilt_direction: str = "right") -> CameraModel:
+        """The same camera with another sensor tilt (used for tilt-sensitivity checks)."""
+        dist = self.dist.copy()
+        dist[13] = np.deg2rad(tilt_deg) * (1.0 if tilt_direction == "right" else -1.0)
+        return CameraModel(K=self.K.copy(), dist=dist, width_px=self.width_px, height_px=self.height_px)
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def fx(self) -> float:
+        return float(self.K[0, 0])
+
+    @property
+    def fy(self) -> float:
+        return float(self.K[1, 1])
+
+    @property
+    def cx(self) -> float:
+        return float(self.K[0, 2])
+
+    @property
+    def cy(self) -> float:
+        return float(self.K[1, 2])
+
+    @property
+    def tau_y_rad(self) -> float:
+        return float(self.dist[13])
+
+    @property
+    def has_lens_distortion(self) -> bool:
+        return bool(np.any(self.dist[:12] != 0.0))
+
+    # ------------------------------------------------------------------ projection
+    def distort_normalized(self, xy: F64) -> F64:
+        """Radial, tangential and thin-prism distortion of normalised coordinates ``(N,2)``."""
+        k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = self.dist[:12]
+        x, y = xy[:, 0], xy[:, 1]
+        r2 = x * x + y * y
+        r4 = r2 * r2
+        r6 = r4 * r2
+        radial = (1 + k1 * r2 + k2 * r4 + k3 * r6) / (1 + k4 * r2 + k5 * r4 + k6 * r6)
+        xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + s1 * r2 + s2 * r4
+        yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + s3 * r2 + s4 * r4
+        return np.stack([xd, yd], axis=1)
+
+    def project(self, points_cam_m: F64) -> F64:
+        """Project camera-frame points ``(N,3)`` (metres, z > 0) to pixels ``(N,2)``."""
+        p = np.asarray(points_cam_m, dtype=np.float64).reshape(-1, 3)
+        xy = p[:, :2] / p[:, 2:3]
+        if self.has_lens_distortion:
+            xy = self.distort_normalized(xy)
+        h = np.column_stack([xy, np.ones(len(xy))]) @ self._tilt.T
+        xt = h[:, 0] / h[:, 2]
+        yt = h[:, 1] / h[:, 2]
+        return np.column_stack([self.K[0, 0] * xt + self.K[0, 2], self.K[1, 1] * yt + self.K[1, 2]])
+
+    def project_world(self, points_world_m: F64, R_cam_from_world: F64, t_cam_m: F64) -> F64:
+        """Project world points with an OpenCV-style pose (``X_cam = R X_world + t``)."""
+        pw = np.asarray(points_world_m, dtype=np.float64).reshape(-1, 3)
+        pc = pw @ np.asarray(R_cam_from_world).T + np.asarray(t_cam_m).reshape(1, 3)
+        return self.project(pc)
+
+    def project_cv2(self, points_world_m: F64, rvec: F64, tvec: F64) -> F64:
+        """Reference projection through ``cv2.projectPoints`` (for tests and cross-checks)."""
+        img, _ = cv2.projectPoints(
+            np.asarray(points_world_m, dtype=np.float64).reshape(-1, 1, 3),
+            np.asarray(rvec, dtype=np.float64).reshape(3, 1),
+            np.asarray(tvec, dtype=np.float64).reshape(3, 1),
+            self.K,
+            self.dist,
+        )
+        return img.reshape(-1, 2)
+
+    def normalize(self, px: F64) -> F64:
+        """Inverse of :meth:`project` up to depth: pixels ``(N,2)`` to normalised ``(x/z, y/z)``."""
+        uv = np.asarray(px, dtype=np.float64).reshape(-1, 2)
+        if self.has_lens_distortion:
+            out = cv2.undistortPoints(
+                uv.reshape(-1, 1, 2), self.K, self.dist, criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-14)
+            )
+            return out.reshape(-1, 2)
+        yt = (uv[:, 1] - self.K[1, 2]) / self.K[1, 1]
+        xt = (uv[:, 0] - self.K[0, 2]) / self.K[0, 0]
+        h = np.column_stack([xt, yt, np.ones(len(xt))]) @ self._tilt_inv.T
+        return h[:, :2] / h[:, 2:3]
+
+    def back_project(self, px: F64, depth_m: F64) -> F64:
+        """Camera-frame points ``(N,3)`` on the rays through ``px`` at depth ``z = depth_m``."""
+        xy = self.normalize(px)
+        z = np.broadcast_to(np.asarray(depth_m, dtype=np.float64), (len(xy),))
+        return np.column_stack([xy * z[:, None], z])
+
+    def projection_jacobian(self, points_cam_m: F64, eps_m: float = 1e-6) -> F64:
+        """d(pixel)/d(point) for camera-frame points: ``(N,2,3)`` px per metre (central differences)."""
+        p = np.asarray(points_cam_m, dtype=np.float64).reshape(-1, 3)
+        jac = np.empty((len(p), 2, 3))
+        for k in range(3):
+            d = np.zeros(3)
+            d[k] = eps_m
+            jac[:, :, k] = (self.project(p + d) - self.project(p - d)) / (2 * eps_m)
+        return jac
