@@ -65,15 +65,15 @@ class Calibration(_Strict):
 
 
 class CameraConfig(_Strict):
-    id: ID = "cam0"
+    id: ID = Field(default="cam0", description="camera id (a Zenoh key chunk and Parquet partition)")
     focal_length_mm: float = Field(gt=0, description="lens focal length f")
     pixel_pitch_um: float = Field(gt=0, description="sensor pixel pitch p")
-    width_px: int = Field(gt=16, le=65536)
-    height_px: int = Field(gt=16, le=65536)
+    width_px: int = Field(gt=16, le=65536, description="image width W")
+    height_px: int = Field(gt=16, le=65536, description="image height H")
     tilt_deg: float = Field(ge=0, lt=30, description="Scheimpflug tilt alpha, read off the adapter")
     tilt_direction: Literal["left", "right"] = "right"
-    fps: float = Field(default=30.0, gt=0, le=10000)
-    calibration: Calibration | None = None
+    fps: float = Field(default=30.0, gt=0, le=10000, description="frame rate (pacing, time stamps of recorded frames)")
+    calibration: Calibration | None = Field(default=None, description="optional [camera.calibration] table")
 
     def model(self) -> CameraModel:
         """The camera model: the calibration when given, else the ideal camera from the physical data."""
@@ -107,9 +107,9 @@ class Pattern(_Strict):
 
 
 class TargetConfig(_Strict):
-    id: ID
-    role: Role
-    pattern: Pattern = Pattern()
+    id: ID = Field(description="target id")
+    role: Role = Field(description="reference (static, on a pier) or measuring (on the deck)")
+    pattern: Pattern = Field(default=Pattern(), description="checkerboard geometry")
     approx_xy_px: tuple[float, float] | None = Field(default=None, description="approximate target centre in the image")
     search_region_px: tuple[int, int, int, int] | None = Field(default=None, description="x0, y0, width, height")
     distance_m: float | None = Field(default=None, gt=0, description="approximate camera distance (survey)")
@@ -126,9 +126,9 @@ class TargetConfig(_Strict):
 class UnitConfig(_Strict):
     """A measuring unit: two reference targets on adjacent piers and the measuring targets between them."""
 
-    id: ID
+    id: ID = Field(description="unit id")
     references: list[ID] = Field(min_length=2, description="reference target ids; the paper uses exactly two")
-    measuring: list[ID] = Field(default_factory=list)
+    measuring: list[ID] = Field(default_factory=list, description="measuring target ids between the references")
 
     @model_validator(mode="after")
     def _distinct(self) -> UnitConfig:
@@ -140,17 +140,17 @@ class UnitConfig(_Strict):
 
 
 class AlarmConfig(_Strict):
-    target: ID
+    target: ID = Field(description="target id")
     max_abs_mm: float | None = Field(default=None, gt=0, description="alarm when |d| exceeds this (x or y)")
     max_rate_mm_per_s: float | None = Field(default=None, gt=0, description="alarm when |dd/dt| exceeds this")
 
 
 class SourceConfig(_Strict):
-    kind: Literal["synthetic", "folder", "video", "camera"] = "synthetic"
-    scenario: str = "bridge-model"
+    kind: Literal["synthetic", "folder", "video", "camera"] = Field(default="synthetic", description="source kind")
+    scenario: str = Field(default="bridge-model", description="synthetic scenario name (bridgecam sim --list)")
     path: str | None = Field(default=None, description="folder, video file, device index, URL or GStreamer pipeline")
-    duration_s: float | None = Field(default=None, gt=0)
-    pace: Literal["realtime", "fast"] = "realtime"
+    duration_s: float | None = Field(default=None, gt=0, description="stop after this long (frames = duration * fps)")
+    pace: Literal["realtime", "fast"] = Field(default="realtime", description="realtime: at camera.fps; fast: as fast as possible")
 
     @model_validator(mode="after")
     def _path(self) -> SourceConfig:
@@ -162,27 +162,27 @@ class SourceConfig(_Strict):
 class DetectConfig(_Strict):
     half_window_px: int | None = Field(default=None, ge=4, le=64, description="corner-fit window half-size; auto when unset")
     search_margin_px: int = Field(default=80, ge=8, description="tracking ROI margin around the prediction")
-    min_contrast_dn: float = Field(default=15.0, gt=0)
+    min_contrast_dn: float = Field(default=15.0, gt=0, description="doubtful below this black-white contrast")
     max_sigma_px: float = Field(default=0.25, gt=0, description="doubtful when a corner's uncertainty is above this")
 
 
 class CompensationConfig(_Strict):
-    method: CompensationMethod = CompensationMethod.full_pose
+    method: CompensationMethod = Field(default=CompensationMethod.full_pose, description="primary method")
     also_compute: list[CompensationMethod] = Field(default_factory=list, description="extra methods recorded side by side")
     degenerate_ratio: float = Field(default=0.02, gt=0, lt=1, description="|s_B g_B - s_A g_A| / mean below this is degenerate")
-    tilt_check_tolerance_deg: float = Field(default=0.5, gt=0)
-    out_of_plane: bool = True
+    tilt_check_tolerance_deg: float = Field(default=0.5, gt=0, description="warn when the estimated tilt differs more")
+    out_of_plane: bool = Field(default=True, description="correct the scale for motion along the bridge (full pose)")
 
 
 class SiteConfig(_Strict):
-    bridge: ID
-    camera: CameraConfig
-    targets: list[TargetConfig] = Field(min_length=2)
-    units: list[UnitConfig] = Field(min_length=1)
-    alarms: list[AlarmConfig] = Field(default_factory=list)
-    source: SourceConfig = SourceConfig()
-    detect: DetectConfig = DetectConfig()
-    compensation: CompensationConfig = CompensationConfig()
+    bridge: ID = Field(description="bridge id (a Zenoh key chunk and Parquet partition)")
+    camera: CameraConfig = Field(description="[camera] table")
+    targets: list[TargetConfig] = Field(min_length=2, description="[[targets]] array")
+    units: list[UnitConfig] = Field(min_length=1, description="[[units]] array")
+    alarms: list[AlarmConfig] = Field(default_factory=list, description="[[alarms]] array")
+    source: SourceConfig = Field(default=SourceConfig(), description="[source] table")
+    detect: DetectConfig = Field(default=DetectConfig(), description="[detect] table")
+    compensation: CompensationConfig = Field(default=CompensationConfig(), description="[compensation] table")
 
     @model_validator(mode="after")
     def _consistent(self) -> SiteConfig:
