@@ -20,7 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "view": ("bridgecam.services.view.service", "view service: live rerun view (viewer, gRPC, web or .rrd)"),
     "router": ("bridgecam.services.common.router_cli", "a Zenoh router (joins sites and services)"),
     "process": ("bridgecam.process", "offline: detect + compensate recorded frames, write Parquet"),
-    "sim": ("bridgecam.sim.cli", "render a synthetic scenario to PNG frames + truth + site config"),
+    "sim": ("bridgecam.sim.export", "render a synthetic scenario to PNG frames + truth + site config"),
     "query": ("bridgecam.services.store.query_cli", "history from the store (over Zenoh or from the files)"),
 }
 

@@ -105,7 +105,8 @@ class BoardSpec:
         for j in range(self.rows):
             for i in range(self.cols):
                 if (i + j) % 2 == 1:
-                    out.append(self.map_mm(np.array([[i * s, j * s], [(i + 1) * s, j * s], [(i + 1) * s, (j + 1) * s], [i * s, (j + 1) * s]])))
+                    sq = [[i * s, j * s], [(i + 1) * s, j * s], [(i + 1) * s, (j + 1) * s], [i * s, (j + 1) * s]]
+                    out.append(self.map_mm(np.array(sq)))
         return out
 
     def shifted(self, dx_px: float, dy_px: float) -> BoardSpec:
@@ -136,7 +137,8 @@ def board_facing(
     skew_deg : float
         Shear: target-plane y is tilted by this angle towards image x.
     **kw
-        Passed on to :class:`BoardSpec` (``black_dn``, ``white_dn``, ``blur_sigma_px``, ``cols``, ``rows``, ``square_mm``).
+        Passed on to :class:`BoardSpec` (``black_dn``, ``white_dn``, ``blur_sigma_px``, ``cols``, ``rows``,
+        ``square_mm``).
     """
     square_mm = float(kw.get("square_mm", 100.0))
     cols = int(kw.get("cols", 3))
