@@ -25,7 +25,7 @@ from bridgecam.schemas import messages
 from bridgecam.schemas.site import SiteConfig, SiteConfigError, load_site
 from bridgecam.services.capture.sources import BadFrame, Frame, SourceError, folder_frames, video_frames
 from bridgecam.services.detect.frameview import FullFrame
-from bridgecam.services.detect.tracker import FrameShapeError
+from bridgecam.services.detect.frameview import FrameShapeError
 
 log = logging.getLogger("bridgecam.process")
 

@@ -171,7 +171,13 @@ class CompensationConfig(_Strict):
     also_compute: list[CompensationMethod] = Field(default_factory=list, description="extra methods recorded side by side")
     degenerate_ratio: float = Field(default=0.02, gt=0, lt=1, description="|s_B g_B - s_A g_A| / mean below this is degenerate")
     tilt_check_tolerance_deg: float = Field(default=0.5, gt=0, description="warn when the estimated tilt differs more")
-    out_of_plane: bool = Field(default=True, description="correct the scale for motion along the bridge (full pose)")
+    out_of_plane: bool = Field(
+        default=False,
+        description="full pose: solve target motion along the bridge from the corner separation (costs x/y precision)",
+    )
+    out_of_plane_window_s: float = Field(
+        default=10.0, ge=0, le=600, description="causal smoothing window of the out-of-plane estimate; 0 = per frame"
+    )
 
 
 class SiteConfig(_Strict):

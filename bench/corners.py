@@ -1,0 +1,397 @@
+"""Corner-localisation benchmark: bridgecam's X-corner fit against the Cramér-Rao bound and three peers.
+
+Run:  NUMBA_NUM_THREADS=1 .venv/bin/python bench/corners.py [--quick]
+
+Prints tables and writes bench/results/corners.json:
+  (a) accuracy at the reference condition (noise 2 DN, blur 1 px, contrast 190 DN, 80 px squares, random
+      sub-pixel positions and rotations within +-3 deg): RMS error vs exact truth (per axis and radial), RMS
+      displacement error between frames with a known shift, the CRB of the same window, the ratio to it, for
+      bridgecam, cv2.cornerSubPix (window sweep), chess-corners 1.6 (ChESS + saddle-point refiner, radius sweep)
+      and pyidi 1.4's compiled Lucas-Kanade (21x21 ROI, displacement only);
+  (b) a one-at-a-time sweep of noise (1-8 DN), blur (0.5-2.5 px) and contrast (40-200 DN) with the bound;
+  (c) speed, single thread: us per corner (20 corners batched), and frames/s of Tracker.process for 10 targets.
+
+Frames come from bridgecam.sim.render (exact: Gaussian PSF before pixel-area integration), quantised to uint8.
+All methods see the same frames. Error convention: pixel centres at integer coordinates.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import logging  # noqa: E402
+import math  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+import warnings  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bridgecam.services.detect.frameview import FullFrame  # noqa: E402
+from bridgecam.services.detect.tracker import Tracker  # noqa: E402
+from bridgecam.services.detect.xcorner import (  # noqa: E402
+    auto_half_window_px,
+    crb_xcorner_closed_form_px,
+    crb_xcorner_px,
+    fit_xcorners,
+)
+from bridgecam.sim.render import board_facing, render  # noqa: E402
+
+log = logging.getLogger("bench.corners")
+cv2.setNumThreads(1)
+OUT = Path(__file__).resolve().parent / "results" / "corners.json"
+CROP_HW = (220, 320)  # one board per rendered frame (80 px squares: plate 240 x 160)
+SUBPIX_WINDOWS = (5, 8, 11, 15)
+CHESS_RADII = (2, 3, 4)
+LK_ROI = 21
+
+
+# ------------------------------------------------------------------------------------------------- scenes
+def make_sequences(n_seq: int, n_frames: int, rng: np.random.Generator, *, square_px=80.0, noise=2.0, blur=1.0,
+                   black=30.0, white=220.0):
+    """n_seq sequences of n_frames frames: one board at a random sub-pixel position and rotation, then shifted
+    by known random sub-pixel amounts (frame 0 is the reference of the displacements)."""
+    seqs = []
+    for _ in range(n_seq):
+        centre = np.array([CROP_HW[1] / 2, CROP_HW[0] / 2]) + rng.uniform(-0.5, 0.5, 2)
+        angle = rng.uniform(-3.0, 3.0)
+        shifts = np.vstack([np.zeros(2), rng.uniform(-2.0, 2.0, (n_frames - 1, 2))])
+        frames, truth = [], []
+        for s in shifts:
+            b = board_facing(centre + s, square_px, angle_deg=angle, black_dn=black, white_dn=white, blur_sigma_px=blur)
+            frames.append(render(CROP_HW, [b], read_noise_dn=noise, rng=rng))
+            truth.append(b.inner_corners_px())
+        seqs.append({"frames": frames, "truth": np.array(truth), "centre": centre, "angle": angle, "shifts": shifts,
+                     "params": dict(square_px=square_px, blur=blur, black=black, white=white)})
+    return seqs
+
+
+def guesses(truth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    return truth + rng.uniform(-1.0, 1.0, truth.shape)
+
+
+# ------------------------------------------------------------------------------------------------- methods
+def run_bridgecam(seqs, R, rng):
+    out = []
+    for s in seqs:
+        pos = []
+        prev = None
+        for f, t in zip(s["frames"], s["truth"]):
+            fit = fit_xcorners(f, guesses(t, rng), R, init=prev)
+            prev = fit
+            pos.append(fit.xy_px)
+        out.append(np.array(pos))
+    return out
+
+
+def run_subpix(seqs, win, rng):
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-5)
+    out = []
+    for s in seqs:
+        pos = []
+        for f, t in zip(s["frames"], s["truth"]):
+            c = guesses(t, rng).astype(np.float32).reshape(-1, 1, 2)
+            r = cv2.cornerSubPix(f, c, (win, win), (-1, -1), crit)
+            pos.append(r.reshape(-1, 2).astype(np.float64))
+        out.append(np.array(pos))
+    return out
+
+
+def chess_detector(radius: int):
+    import chess_corners as cc
+
+    cfg = cc.DetectorConfig.from_dict({"strategy": {"chess": {"refiner": {"saddle_point": {
+        "radius": radius, "det_margin": 0.001, "max_offset": 1.5, "min_abs_det": 1e-4}}, "ring": "canonical"}}})
+    return cc.Detector(cfg)
+
+
+def run_chess(seqs, radius, rng, half=20):
+    det = chess_detector(radius)
+    out = []
+    for s in seqs:
+        pos = []
+        for f, t in zip(s["frames"], s["truth"]):
+            row = []
+            for g in guesses(t, rng):
+                x0, y0 = int(round(g[0])) - half, int(round(g[1])) - half
+                crop = np.ascontiguousarray(f[y0 : y0 + 2 * half + 1, x0 : x0 + 2 * half + 1])
+                xy = np.asarray(det.detect(crop).xy, dtype=np.float64).reshape(-1, 2) + (x0, y0)
+                if len(xy) == 0:
+                    row.append([np.nan, np.nan])
+                    continue
+                row.append(xy[np.argmin(np.hypot(*(xy - g).T))])
+            pos.append(row)
+        out.append(np.array(pos))
+    return out
+
+
+def run_pyidi(seqs):
+    """pyidi 1.4 LucasKanade (compiled kernel), ROI 21x21, frame 0 as the reference: displacements only."""
+    import pyidi
+
+    out = []
+    with tempfile.TemporaryDirectory() as tmp, warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for s in seqs:
+            video = pyidi.VideoReader(np.array(s["frames"]), root=tmp)
+            lk = pyidi.LucasKanade(video)
+            lk.configure(roi_size=(LK_ROI, LK_ROI), verbose=0, show_pbar=False, processes=1, use_compiled_kernel=True)
+            t0 = s["truth"][0]
+            lk.set_points(np.rint(t0[:, ::-1]).astype(np.int64))  # (row, col)
+            d = lk.get_displacements(autosave=False)  # (points, frames, (dy, dx))
+            out.append(np.transpose(d[:, :, ::-1], (1, 0, 2)))  # (frames, points, (dx, dy))
+    return out
+
+
+# ------------------------------------------------------------------------------------------------- metrics
+def metrics(seqs, pos, displacement_only=False):
+    err, derr = [], []
+    for s, p in zip(seqs, pos):
+        t = s["truth"]
+        if not displacement_only:
+            err.append((p - t).reshape(-1, 2))
+        dp = p[1:] - (p[0] if not displacement_only else 0.0)
+        dt = t[1:] - t[0]
+        derr.append((dp - dt).reshape(-1, 2))
+    res = {}
+    if err:
+        e = np.concatenate(err)
+        ok = np.all(np.isfinite(e), axis=1)
+        res["rms_axis_px"] = float(np.sqrt(np.mean(e[ok] ** 2)))
+        res["rms_radial_px"] = float(np.sqrt(np.mean(np.sum(e[ok] ** 2, axis=1))))
+        res["bias_xy_px"] = [float(v) for v in np.mean(e[ok], axis=0)]
+        res["failures"] = int(np.sum(~ok))
+    d = np.concatenate(derr)
+    ok = np.all(np.isfinite(d), axis=1)
+    res["disp_rms_axis_px"] = float(np.sqrt(np.mean(d[ok] ** 2)))
+    res["disp_rms_radial_px"] = float(np.sqrt(np.mean(np.sum(d[ok] ** 2, axis=1))))
+    res["n_corners"] = int(sum(p.shape[0] * p.shape[1] for p in pos))
+    return res
+
+
+def numeric_crb(seqs, R, noise, n_sub):
+    """Mean per-axis CRB over a subset of corners (finite differences of the renderer, same window)."""
+    vals = []
+    for s in seqs[:n_sub]:
+        pr = s["params"]
+
+        def rend(dx, dy, s=s, pr=pr):
+            b = board_facing(s["centre"] + (dx, dy), pr["square_px"], angle_deg=s["angle"], black_dn=pr["black"],
+                             white_dn=pr["white"], blur_sigma_px=pr["blur"])
+            return render(CROP_HW, [b], quantize=False)
+
+        for c in s["truth"][0]:
+            vals.append(crb_xcorner_px(rend, c, R, noise))
+    return float(np.sqrt(np.mean(np.square(vals))))
+
+
+# ------------------------------------------------------------------------------------------------- parts
+def part_a(rng, n_seq, n_frames):
+    R = auto_half_window_px(80.0)
+    seqs = make_sequences(n_seq, n_frames, rng)
+    crb = numeric_crb(seqs, R, 2.0, n_sub=min(6, n_seq))
+    crb_closed = crb_xcorner_closed_form_px(190.0, 2.0, 1.0, R)
+    rows = {}
+    rows["bridgecam"] = {**metrics(seqs, run_bridgecam(seqs, R, rng)), "window": f"R={R} ({2 * R + 1}x{2 * R + 1})",
+                         "crb_axis_px": crb}
+    best = None
+    for w in SUBPIX_WINDOWS:
+        m = metrics(seqs, run_subpix(seqs, w, rng))
+        m["window"] = f"winSize={w} ({2 * w + 1}x{2 * w + 1})"
+        m["crb_axis_px"] = numeric_crb(seqs, w, 2.0, n_sub=min(3, n_seq))
+        rows[f"cornerSubPix w={w}"] = m
+        if best is None or m["disp_rms_axis_px"] < rows[best]["disp_rms_axis_px"]:
+            best = f"cornerSubPix w={w}"
+    bestc = None
+    for r in CHESS_RADII:
+        m = metrics(seqs, run_chess(seqs, r, rng))
+        m["window"] = f"ChESS + saddle_point radius={r}"
+        m["crb_axis_px"] = float("nan")
+        rows[f"chess-corners r={r}"] = m
+        if bestc is None or m["disp_rms_axis_px"] < rows[bestc]["disp_rms_axis_px"]:
+            bestc = f"chess-corners r={r}"
+    m = metrics(seqs, run_pyidi(seqs), displacement_only=True)
+    m["window"] = f"LK roi {LK_ROI}x{LK_ROI}"
+    m["crb_axis_px"] = numeric_crb(seqs, LK_ROI // 2, 2.0, n_sub=min(3, n_seq))
+    rows["pyidi LK"] = m
+    for k, v in rows.items():
+        c = v["crb_axis_px"]
+        v["ratio_to_crb"] = v["rms_axis_px"] / c if "rms_axis_px" in v and c == c else float("nan")
+        v["disp_ratio_to_crb"] = v["disp_rms_axis_px"] / (math.sqrt(2) * c) if c == c else float("nan")
+    return {"R": R, "crb_axis_px": crb, "crb_closed_form_axis_px": crb_closed, "rows": rows, "best_subpix": best,
+            "best_chess": bestc, "n_seq": n_seq, "n_frames": n_frames}
+
+
+def part_b(rng, n_seq, n_frames):
+    R = auto_half_window_px(80.0)
+    cells = [("noise_dn", v, dict(noise=v)) for v in (1.0, 2.0, 4.0, 8.0)]
+    cells += [("blur_px", v, dict(blur=v)) for v in (0.5, 1.0, 1.5, 2.5)]
+    cells += [("contrast_dn", v, dict(black=125.0 - v / 2, white=125.0 + v / 2)) for v in (40.0, 100.0, 200.0)]
+    out = []
+    for name, val, kw in cells:
+        seqs = make_sequences(n_seq, n_frames, rng, **kw)
+        noise = kw.get("noise", 2.0)
+        m = metrics(seqs, run_bridgecam(seqs, R, rng))
+        sp = metrics(seqs, run_subpix(seqs, 11, rng))
+        crb = numeric_crb(seqs, R, noise, n_sub=2)
+        contrast = kw.get("white", 220.0) - kw.get("black", 30.0)
+        # reported uncertainty (mean of the fit's sigma) on the reference frames
+        sig = float(np.nanmean([fit_xcorners(s["frames"][0], s["truth"][0], R).sigma_xy_px for s in seqs]))
+        out.append({"param": name, "value": val, "bridgecam_rms_axis_px": m["rms_axis_px"],
+                    "bridgecam_disp_rms_axis_px": m["disp_rms_axis_px"], "bridgecam_failures": m["failures"],
+                    "reported_sigma_px": sig, "crb_axis_px": crb,
+                    "crb_closed_form_axis_px": crb_xcorner_closed_form_px(contrast, noise, kw.get("blur", 1.0), R),
+                    "ratio_to_crb": m["rms_axis_px"] / crb, "subpix11_rms_axis_px": sp["rms_axis_px"]})
+    return {"R": R, "cells": out, "n_seq": n_seq, "n_frames": n_frames}
+
+
+def part_c(rng):
+    import pyidi
+
+    R = auto_half_window_px(80.0)
+    W, H = 1800, 540
+    grid = [(i, j) for i in range(5) for j in range(2)]
+    centres = [np.array([200.0 + 330 * i, 140.0 + 260 * j]) + rng.uniform(-0.5, 0.5, 2) for i, j in grid]
+    boards = [board_facing(c, 80.0, black_dn=30, white_dn=220, blur_sigma_px=1.0) for c in centres]
+    frames = [render((H, W), boards, read_noise_dn=2.0, rng=rng) for _ in range(4)]
+    truth = np.concatenate([b.inner_corners_px() for b in boards])
+    n = len(truth)
+    res = {"n_corners": n, "R": R}
+    g = truth + rng.uniform(-0.5, 0.5, truth.shape)
+    prev = fit_xcorners(frames[0], g, R)
+    reps = 60
+    t = time.perf_counter()
+    for k in range(reps):
+        prev = fit_xcorners(frames[k % 4], prev.xy_px, R, init=prev)
+    res["bridgecam_warm_us_per_corner"] = (time.perf_counter() - t) / reps / n * 1e6
+    t = time.perf_counter()
+    for k in range(reps // 3):
+        fit_xcorners(frames[k % 4], g, R)
+    res["bridgecam_cold_us_per_corner"] = (time.perf_counter() - t) / (reps // 3) / n * 1e6
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-5)
+    t = time.perf_counter()
+    for k in range(reps):
+        cv2.cornerSubPix(frames[k % 4], g.astype(np.float32).reshape(-1, 1, 2), (11, 11), (-1, -1), crit)
+    res["cornerSubPix11_us_per_corner"] = (time.perf_counter() - t) / reps / n * 1e6
+    det = chess_detector(3)
+    crops = [np.ascontiguousarray(frames[0][int(y) - 20 : int(y) + 21, int(x) - 20 : int(x) + 21]) for x, y in g]
+    t = time.perf_counter()
+    for _ in range(reps):
+        for c in crops:
+            det.detect(c)
+    res["chess_corners_us_per_corner"] = (time.perf_counter() - t) / reps / n * 1e6
+    with tempfile.TemporaryDirectory() as tmp, warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        nf = 40
+        video = pyidi.VideoReader(np.array([frames[k % 4] for k in range(nf)]), root=tmp)
+        lk = pyidi.LucasKanade(video)
+        lk.configure(roi_size=(LK_ROI, LK_ROI), verbose=0, show_pbar=False, processes=1, use_compiled_kernel=True)
+        lk.set_points(np.rint(truth[:, ::-1]).astype(np.int64))
+        lk.get_displacements(autosave=False)  # compile
+        t = time.perf_counter()
+        lk.get_displacements(autosave=False)
+        res["pyidi_lk_us_per_corner"] = (time.perf_counter() - t) / (nf - 1) / n * 1e6
+    # Tracker.process for 10 targets
+    from bridgecam.schemas.site import parse_site
+
+    site = parse_site({"bridge": "bench", "camera": {"focal_length_mm": 50, "pixel_pitch_um": 3.45, "width_px": W,
+                       "height_px": H, "tilt_deg": 5},
+                       "targets": [{"id": f"T{k}", "role": "reference" if k < 2 else "measuring",
+                                    "approx_xy_px": (float(c[0]) + 8, float(c[1]) - 5)} for k, c in enumerate(centres)],
+                       "units": [{"id": "u", "references": ["T0", "T1"],
+                                  "measuring": [f"T{k}" for k in range(2, 10)]}]})
+    tr = Tracker(site)
+    tr.process(FullFrame(frames[0]), 0, 0)
+    nfr = 150
+    views = [FullFrame(f) for f in frames]
+    t = time.perf_counter()
+    for k in range(1, nfr + 1):
+        fo = tr.process(views[k % 4], k, k)
+    dt = time.perf_counter() - t
+    res["tracker_fps_10_targets"] = nfr / dt
+    res["tracker_us_per_corner_all_in"] = dt / nfr / n * 1e6
+    res["tracker_all_ok"] = all(o.status.name == "OK" for o in fo.targets.values())
+    return res
+
+
+# ------------------------------------------------------------------------------------------------- main
+def _fmt(v, nd=4):
+    return "   -   " if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.{nd}f}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer samples (smoke run)")
+    ap.add_argument("--seed", type=int, default=2024)
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+    rng = np.random.default_rng(args.seed)
+    n_a, f_a = (6, 4) if args.quick else (24, 6)
+    n_b, f_b = (3, 3) if args.quick else (10, 4)
+    t0 = time.perf_counter()
+    a = part_a(rng, n_a, f_a)
+    print(f"\n(a) reference condition: noise 2 DN, blur 1 px, contrast 190 DN, squares 80 px, rotations +-3 deg; "
+          f"{n_a} sequences x {f_a} frames x 2 corners = {2 * n_a * f_a} corners, {2 * n_a * (f_a - 1)} displacements "
+          f"(shifts up to +-2 px). bridgecam window R = {a['R']} px (auto: min(0.4*square, square/2 - 3 blur, 24)).")
+    print(f"    CRB per axis for R={a['R']}: numeric {a['crb_axis_px']:.5f} px (renderer finite differences, "
+          f"{min(6, n_a) * 2} corners), closed form {a['crb_closed_form_axis_px']:.5f} px")
+    hdr = (
+        f"{'method':24s} {'window':34s} {'rms/axis':>9s} {'radial':>9s} {'disp/axis':>9s} {'CRB/axis':>9s} "
+        f"{'ratio':>6s} {'dratio':>6s} fail"
+    )
+    print(hdr)
+    for k, v in a["rows"].items():
+        print(f"{k:24s} {v['window']:34s} {_fmt(v.get('rms_axis_px'))} {_fmt(v.get('rms_radial_px'))} "
+              f"{_fmt(v['disp_rms_axis_px'])} {_fmt(v['crb_axis_px'], 5)} {_fmt(v['ratio_to_crb'], 2):>6s} "
+              f"{_fmt(v['disp_ratio_to_crb'], 2):>6s} {v.get('failures', 0)}")
+    print(
+        "    ratio = rms/axis / CRB of that method's window; dratio = disp/axis / (sqrt2 * CRB); "
+        "pyidi gives displacements only"
+    )
+    b = part_b(rng, n_b, f_b)
+    print(
+        f"\n(b) sweep around the reference (one parameter at a time), bridgecam R = {b['R']}, "
+        f"{n_b} sequences x {f_b} frames per cell"
+    )
+    print(
+        f"{'param':12s} {'value':>6s} {'rms/axis':>9s} {'disp/axis':>9s} {'sigma_rep':>9s} {'CRB':>9s} "
+        f"{'CRB_cf':>9s} {'ratio':>6s} {'subpix11':>9s} fail"
+    )
+    for c in b["cells"]:
+        print(
+            f"{c['param']:12s} {c['value']:6.1f} {_fmt(c['bridgecam_rms_axis_px'])} "
+            f"{_fmt(c['bridgecam_disp_rms_axis_px'])} "
+            f"{_fmt(c['reported_sigma_px'])} {_fmt(c['crb_axis_px'], 5)} {_fmt(c['crb_closed_form_axis_px'], 5)} "
+            f"{c['ratio_to_crb']:6.2f} {_fmt(c['subpix11_rms_axis_px'])} {c['bridgecam_failures']}"
+        )
+    c = part_c(rng)
+    print(f"\n(c) speed, one thread (NUMBA_NUM_THREADS={os.environ.get('NUMBA_NUM_THREADS')}, cv2.setNumThreads(1)), "
+          f"{c['n_corners']} corners per frame, R = {c['R']}")
+    for k in ("bridgecam_warm_us_per_corner", "bridgecam_cold_us_per_corner", "cornerSubPix11_us_per_corner",
+              "chess_corners_us_per_corner", "pyidi_lk_us_per_corner", "tracker_us_per_corner_all_in"):
+        print(f"    {k:34s} {c[k]:9.1f} us")
+    print(f"    Tracker.process, 10 targets (1800x540 frames): {c['tracker_fps_10_targets']:.0f} frames/s "
+          f"(all OK: {c['tracker_all_ok']})")
+    print(
+        "    chess-corners: detector + refiner on a 41x41 crop per corner; "
+        "pyidi: per point per frame incl. its frame loop"
+    )
+    res = {"a_accuracy": a, "b_sweep": b, "c_speed": c, "seed": args.seed, "quick": args.quick,
+           "runtime_s": time.perf_counter() - t0}
+    OUT.parent.mkdir(parents=True, exist_ok=True)
+    OUT.write_text(json.dumps(res, indent=1, default=float))
+    print(f"\nwrote {OUT} in {res['runtime_s']:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

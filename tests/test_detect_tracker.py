@@ -1,0 +1,190 @@
+"""Frame-to-frame tracking of targets (bridgecam.services.detect.tracker / frameview) on rendered frames."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bridgecam.schemas.site import SiteConfig, parse_site
+from bridgecam.services.detect.frameview import FrameDtypeError, FrameShapeError, FullFrame, RoiFrame
+from bridgecam.services.detect.tracker import Tracker
+from bridgecam.sim.render import board_facing, render
+from bridgecam.types import TargetStatus
+
+H, W = 360, 720
+CENTRES = [np.array([180.0, 180.0]), np.array([520.0, 170.0])]
+SQUARE = 60.0
+
+
+def _site(hints: bool = True, **detect: float) -> SiteConfig:
+    targets = []
+    for k, c in enumerate(CENTRES):
+        t: dict[str, object] = {"id": f"T{k}", "role": "reference"}
+        if hints:
+            t["approx_xy_px"] = (float(c[0]) + 12.0, float(c[1]) - 9.0)
+        targets.append(t)
+    return parse_site(
+        {
+            "bridge": "b",
+            "camera": {"focal_length_mm": 50, "pixel_pitch_um": 3.45, "width_px": W, "height_px": H, "tilt_deg": 5},
+            "targets": targets,
+            "units": [{"id": "u", "references": ["T0", "T1"]}],
+            "detect": detect,
+        }
+    )
+
+
+def _frame(offsets, rng, occlude: int | None = None):
+    boards = [
+        board_facing(c + o, SQUARE, black_dn=30, white_dn=220, blur_sigma_px=1.0) for c, o in zip(CENTRES, offsets)
+    ]
+    img = render((H, W), boards, read_noise_dn=2.0, rng=rng)
+    if occlude is not None:  # a passing vehicle covers the whole target
+        cx, cy = (CENTRES[occlude] + offsets[occlude]).astype(int)
+        img[cy - 80 : cy + 80, cx - 120 : cx + 120] = 95
+    return img, [b.inner_corners_px() for b in boards]
+
+
+def _err(obs, truth) -> float:
+    return float(np.max(np.abs(obs.corners_xy_px - truth)))
+
+
+def test_acquires_from_approximate_positions_and_tracks_slow_motion_subpixel():
+    rng = np.random.default_rng(0)
+    tr = Tracker(_site())
+    for seq in range(5):
+        offs = [np.array([0.37 * seq, -0.21 * seq]), np.array([-0.15 * seq, 0.4 * seq])]
+        img, truth = _frame(offs, rng)
+        fo = tr.process(FullFrame(img), seq, 1000 * seq)
+        assert fo.seq == seq and fo.t_capture_ns == 1000 * seq
+        for k in range(2):
+            o = fo.targets[f"T{k}"]
+            assert o.status is TargetStatus.OK
+            assert _err(o, truth[k]) < 0.03
+            assert np.all(o.sigma_xy_px < 0.02) and np.all(o.contrast_dn > 150)
+    assert tr.state() == {"T0": "OK", "T1": "OK"}
+
+
+def test_survives_a_60px_jump_between_frames():
+    rng = np.random.default_rng(1)
+    tr = Tracker(_site())
+    offs = [np.zeros(2), np.zeros(2)]
+    img, _ = _frame(offs, rng)
+    tr.process(img, 0, 0)
+    offs = [np.array([60.0, 12.0]), np.array([-8.0, -55.0])]
+    img, truth = _frame(offs, rng)
+    fo = tr.process(img, 1, 0)
+    for k in range(2):
+        assert fo.targets[f"T{k}"].status is TargetStatus.OK
+        assert _err(fo.targets[f"T{k}"], truth[k]) < 0.03
+
+
+def test_occlusion_gives_lost_with_nan_then_reacquires():
+    rng = np.random.default_rng(2)
+    tr = Tracker(_site())
+    zero = [np.zeros(2), np.zeros(2)]
+    statuses = []
+    for seq in range(6):
+        img, truth = _frame(zero, rng, occlude=0 if seq in (2, 3) else None)
+        fo = tr.process(img, seq, 0)
+        o = fo.targets["T0"]
+        statuses.append(o.status)
+        if o.status is TargetStatus.LOST:
+            assert np.all(np.isnan(o.corners_xy_px)) and not o.usable  # never the last value
+        else:
+            assert _err(o, truth[0]) < 0.03
+        assert fo.targets["T1"].status is TargetStatus.OK
+    ok, lost = TargetStatus.OK, TargetStatus.LOST
+    assert statuses == [ok, ok, lost, lost, ok, ok]
+
+
+def test_roi_frames_give_the_same_corners_as_full_frames():
+    rng = np.random.default_rng(3)
+    full, roi = Tracker(_site()), Tracker(_site())
+    for seq in range(3):
+        offs = [np.array([0.5 * seq, 0.2 * seq]), np.array([0.1 * seq, -0.3 * seq])]
+        img, _ = _frame(offs, rng)
+        regions = roi.rois()
+        assert len(regions) == 2 and all(w * h < H * W for _, _, _, w, h in regions)
+        crops = [(x0, y0, img[y0 : y0 + h, x0 : x0 + w].copy()) for _, x0, y0, w, h in regions]
+        a = full.process(FullFrame(img), seq, 0)
+        b = roi.process(RoiFrame(crops, (H, W)), seq, 0)
+        for k in a.targets:
+            assert b.targets[k].status is TargetStatus.OK
+            np.testing.assert_allclose(b.targets[k].corners_xy_px, a.targets[k].corners_xy_px, atol=1e-5)
+
+
+def test_acquires_without_configured_positions_from_the_whole_frame():
+    rng = np.random.default_rng(4)
+    tr = Tracker(_site(hints=False))
+    img, truth = _frame([np.zeros(2), np.zeros(2)], rng)
+    fo = tr.process(img, 0, 0)
+    for k in range(2):  # assigned left to right
+        assert fo.targets[f"T{k}"].status is TargetStatus.OK
+        assert _err(fo.targets[f"T{k}"], truth[k]) < 0.03
+
+
+def test_target_moving_out_of_the_image_is_out_of_image():
+    rng = np.random.default_rng(5)
+    tr = Tracker(_site())
+    status = None
+    for seq in range(12):
+        offs = [np.array([-16.0 * seq, 0.0]), np.zeros(2)]
+        img, _ = _frame(offs, rng)
+        fo = tr.process(img, seq, 0)
+        status = fo.targets["T0"].status
+        if status is TargetStatus.OUT_OF_IMAGE:
+            assert np.all(np.isnan(fo.targets["T0"].corners_xy_px))
+            break
+        assert status is TargetStatus.OK
+    assert status is TargetStatus.OUT_OF_IMAGE
+
+
+def test_quality_thresholds_mark_doubtful():
+    rng = np.random.default_rng(6)
+    tr = Tracker(_site(max_sigma_px=0.001))  # tighter than the ~0.004 px this frame allows
+    img, truth = _frame([np.zeros(2), np.zeros(2)], rng)
+    fo = tr.process(img, 0, 0)
+    assert fo.targets["T0"].status is TargetStatus.DOUBTFUL
+    assert fo.targets["T0"].usable and _err(fo.targets["T0"], truth[0]) < 0.03
+
+
+def test_rejects_frames_of_the_wrong_size_shape_or_dtype():
+    tr = Tracker(_site())
+    with pytest.raises(FrameShapeError):
+        tr.process(np.zeros((H, W + 1), np.uint8), 0, 0)
+    with pytest.raises(FrameShapeError):
+        tr.process(np.zeros((H, W, 2), np.uint8), 0, 0)
+    with pytest.raises(FrameShapeError):
+        tr.process(np.zeros((W,), np.uint8), 0, 0)
+    with pytest.raises(FrameDtypeError):
+        tr.process(np.zeros((H, W), np.int32), 0, 0)
+    with pytest.raises(FrameDtypeError):
+        tr.process(np.zeros((H, W), bool), 0, 0)
+    with pytest.raises(FrameShapeError):
+        RoiFrame([(W - 10, 0, np.zeros((20, 20), np.uint8))], (H, W))
+    with pytest.raises(ValueError):  # both are ValueErrors for callers that do not care which
+        tr.process([[0]], 0, 0)  # type: ignore[arg-type]
+
+
+def test_bgr_and_uint16_frames_are_accepted():
+    rng = np.random.default_rng(7)
+    img, truth = _frame([np.zeros(2), np.zeros(2)], rng)
+    bgr = np.repeat(img[:, :, None], 3, axis=2)
+    fo = Tracker(_site()).process(bgr, 0, 0)
+    assert _err(fo.targets["T0"], truth[0]) < 0.03
+    fo16 = Tracker(_site()).process(img.astype(np.uint16) * 256, 0, 0)
+    assert _err(fo16.targets["T0"], truth[0]) < 0.03
+
+
+def test_corrupt_frames_give_lost_not_exceptions():
+    rng = np.random.default_rng(8)
+    tr = Tracker(_site())
+    img, _ = _frame([np.zeros(2), np.zeros(2)], rng)
+    tr.process(img, 0, 0)
+    for seq, bad in enumerate([np.full((H, W), np.nan), np.zeros((H, W), np.uint8), np.full((H, W), np.inf)], 1):
+        fo = tr.process(bad, seq, 0)
+        assert all(o.status is TargetStatus.LOST and not o.usable for o in fo.targets.values())
+    img, truth = _frame([np.zeros(2), np.zeros(2)], rng)
+    fo = tr.process(img, 9, 0)
+    assert fo.targets["T1"].status is TargetStatus.OK and _err(fo.targets["T1"], truth[1]) < 0.03
