@@ -14,6 +14,7 @@ import numpy as np
 
 from bridgecam.pipeline import MeasurementPipeline
 from bridgecam.schemas.site import SiteConfig
+from bridgecam.services.capture.producer import initial_regions, merge_regions
 from bridgecam.services.detect.frameview import FullFrame, RoiFrame
 from bridgecam.sim.scene import Scene
 from bridgecam.types import Displacement
@@ -65,23 +66,6 @@ class EvalResult:
         return out
 
 
-def initial_regions(site: SiteConfig) -> list[tuple[int, int, int, int]]:
-    """Regions capture sends before detect has asked for any: each target's configured search region."""
-    W, H = site.camera.width_px, site.camera.height_px
-    out = []
-    for t in site.targets:
-        if t.search_region_px is not None:
-            out.append(tuple(int(v) for v in t.search_region_px))
-        elif t.approx_xy_px is not None:
-            x, y = t.approx_xy_px
-            r = 400
-            x0, y0 = max(0, int(x - r)), max(0, int(y - r))
-            out.append((x0, y0, min(W, int(x + r)) - x0, min(H, int(y + r)) - y0))
-        else:
-            return [(0, 0, W, H)]
-    return out  # type: ignore[return-value]
-
-
 def evaluate_scene(
     scene: Scene,
     site: SiteConfig,
@@ -103,7 +87,7 @@ def evaluate_scene(
         else:
             view = FullFrame(scene.render(i, rng=rng))
         _, result = pipe.step(view, i, scene.t_ns(i))
-        regions = _merge([(x0, y0, w, h) for (_tid, x0, y0, w, h) in pipe.tracker.rois()])
+        regions = merge_regions([(x0, y0, w, h) for (_tid, x0, y0, w, h) in pipe.tracker.rois()])
         truth = scene.truth(i)
         for d in result.displacements:
             if d.role != "measuring":
@@ -123,17 +107,6 @@ def _add(errors: dict[tuple[str, str], SeriesErrors], d: Displacement, truth_mm:
     e.raw_y.append(d.raw_dy_mm - float(truth_mm[1]))
     e.cor_x.append(d.dx_mm - float(truth_mm[0]))
     e.cor_y.append(d.dy_mm - float(truth_mm[1]))
-
-
-def _merge(regions: list[tuple[int, int, int, int]]) -> list[tuple[int, int, int, int]]:
-    """Drop regions fully inside another (identical requests from several targets)."""
-    out: list[tuple[int, int, int, int]] = []
-    for r in sorted(set(regions), key=lambda r: -(r[2] * r[3])):
-        x0, y0, w, h = r
-        if any(x0 >= a and y0 >= b and x0 + w <= a + c and y0 + h <= b + d for (a, b, c, d) in out):
-            continue
-        out.append(r)
-    return out
 
 
 def subsample(n_frames: int, count: int) -> list[int]:

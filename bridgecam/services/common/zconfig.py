@@ -1,0 +1,171 @@
+"""Zenoh connection flags, written once for every service and the router (STYLE.md, zenoh-python examples).
+
+Resolution order (later wins): a JSON5 file (``--config`` or ``$BRIDGECAM_ZENOH_CONFIG``), the bridgecam
+defaults (applied only when no file is given), environment variables, command-line flags, then each
+``--cfg KEY:VALUE``.
+
+bridgecam defaults, chosen for services on a shared machine:
+
+- mode ``client`` when a connect endpoint is given, else ``peer``;
+- multicast scouting **off**, so tests and unrelated deployments never discover each other;
+- shared memory **on** (implicit SHM for large messages between co-located processes, DESIGN.md rule 5).
+
+Environment variables: ``BRIDGECAM_ZENOH_CONFIG`` (file), ``BRIDGECAM_ZENOH_MODE``,
+``BRIDGECAM_ZENOH_CONNECT`` and ``BRIDGECAM_ZENOH_LISTEN`` (comma-separated endpoints); flags override them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+log = logging.getLogger(__name__)
+
+MODES = ("peer", "client", "router")
+ENV_CONFIG = "BRIDGECAM_ZENOH_CONFIG"
+ENV_MODE = "BRIDGECAM_ZENOH_MODE"
+ENV_CONNECT = "BRIDGECAM_ZENOH_CONNECT"
+ENV_LISTEN = "BRIDGECAM_ZENOH_LISTEN"
+
+
+class ZenohConfigError(ValueError):
+    """Invalid connection settings; the message names the flag or variable and why."""
+
+
+def add_zenoh_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add the shared Zenoh connection flags to ``parser`` (in an argument group) and return it."""
+    g = parser.add_argument_group("zenoh")
+    g.add_argument("--mode", choices=MODES, default=None, help="zenoh mode (default: client with --connect, else peer)")
+    g.add_argument(
+        "--connect",
+        "-e",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    g.add_argument(
+        "--listen", "-l", action="append", default=None, metavar="ENDPOINT", help="endpoint to listen on (repeatable)"
+    )
+    g.add_argument("--config", dest="zenoh_config", default=None, metavar="FILE", help="zenoh JSON5 configuration file")
+    g.add_argument(
+        "--cfg",
+        action="append",
+        default=None,
+        metavar="KEY:VALUE",
+        help="set one zenoh config key to a JSON5 value, e.g. 'transport/link/tx/queue/size/data:4' "
+        "(repeatable; applied last)",
+    )
+    g.add_argument(
+        "--multicast-scouting",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="UDP multicast scouting (default: off)",
+    )
+    g.add_argument(
+        "--shm",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="shared-memory transport between co-located processes (default: on)",
+    )
+    return parser
+
+
+def _get(args: argparse.Namespace | Mapping[str, Any] | None, name: str) -> Any:
+    if args is None:
+        return None
+    if isinstance(args, Mapping):
+        return args.get(name)
+    return getattr(args, name, None)
+
+
+def _split_env(value: str | None) -> list[str] | None:
+    if not value:
+        return None
+    return [v.strip() for v in value.split(",") if v.strip()]
+
+
+def _insert(conf: zenoh.Config, key: str, value: Any, origin: str) -> None:
+    try:
+        conf.insert_json5(key, json.dumps(value))
+    except Exception as exc:  # noqa: BLE001 - zenoh raises ZError
+        raise ZenohConfigError(f"{origin}: cannot set {key!r} to {value!r}: {exc}") from None
+
+
+def parse_cfg_item(item: str) -> tuple[str, str]:
+    """Split ``KEY:VALUE`` (the value is JSON5; the key is the part before the first ':')."""
+    key, sep, value = item.partition(":")
+    if not sep or not key or not value:
+        raise ZenohConfigError(f"--cfg {item!r}: expected KEY:VALUE, e.g. 'scouting/multicast/enabled:false'")
+    return key, value
+
+
+def zenoh_config(
+    args: argparse.Namespace | Mapping[str, Any] | None = None, env: Mapping[str, str] | None = None
+) -> zenoh.Config:
+    """Build the :class:`zenoh.Config` for a service or router.
+
+    Parameters
+    ----------
+    args : argparse.Namespace or mapping, optional
+        Values of the flags of :func:`add_zenoh_args` (a mapping may use the same names: ``mode``,
+        ``connect``, ``listen``, ``zenoh_config`` or ``config``, ``cfg``, ``multicast_scouting``, ``shm``).
+    env : mapping, optional
+        Environment (default ``os.environ``).
+
+    Raises
+    ------
+    ZenohConfigError
+        For an unreadable file, an unknown mode or a bad ``--cfg`` item.
+    """
+    env = os.environ if env is None else env
+    path = _get(args, "zenoh_config") or _get(args, "config") or env.get(ENV_CONFIG)
+    if path:
+        try:
+            conf = zenoh.Config.from_file(str(Path(path)))
+        except Exception as exc:  # noqa: BLE001
+            raise ZenohConfigError(f"zenoh config file {path!r}: {exc}") from None
+    else:
+        conf = zenoh.Config()
+
+    connect = _get(args, "connect") or _split_env(env.get(ENV_CONNECT))
+    listen = _get(args, "listen") or _split_env(env.get(ENV_LISTEN))
+    mode = _get(args, "mode") or env.get(ENV_MODE) or None
+    if mode is None and not path:
+        mode = "client" if connect else "peer"
+    if mode is not None:
+        if mode not in MODES:
+            raise ZenohConfigError(f"zenoh mode {mode!r}: expected one of {MODES}")
+        _insert(conf, "mode", mode, "mode")
+    if connect:
+        _insert(conf, "connect/endpoints", list(connect), "connect")
+    if listen:
+        _insert(conf, "listen/endpoints", list(listen), "listen")
+
+    scouting = _get(args, "multicast_scouting")
+    if scouting is None and not path:
+        scouting = False
+    if scouting is not None:
+        _insert(conf, "scouting/multicast/enabled", bool(scouting), "multicast scouting")
+
+    shm = _get(args, "shm")
+    if shm is None and not path:
+        shm = True
+    if shm is not None:
+        _insert(conf, "transport/shared_memory/enabled", bool(shm), "shm")
+
+    for item in _get(args, "cfg") or []:
+        key, value = parse_cfg_item(item)
+        try:
+            conf.insert_json5(key, value)
+        except Exception as exc:  # noqa: BLE001
+            raise ZenohConfigError(f"--cfg {item!r}: {exc}") from None
+    log.debug("zenoh config: mode=%s connect=%s listen=%s", mode, connect, listen)
+    return conf
