@@ -94,7 +94,8 @@ def test_qos_never_mixes_block_and_drop_on_one_priority() -> None:
         assert q.reliability == zenoh.Reliability.RELIABLE
     assert all(len(ccs) == 1 for ccs in by_priority.values()), by_priority
     assert QOS["frames"].congestion_control == zenoh.CongestionControl.BLOCK
-    assert QOS["frames"].priority == zenoh.Priority.DATA_LOW and QOS["frames"].inbox == "ring"
+    assert QOS["frames"].priority == zenoh.Priority.DATA_LOW and QOS["frames"].inbox == "fifo"
+    assert QOS["thumbnails"].inbox == "ring"
     assert QOS["corners"].priority == zenoh.Priority.DATA_HIGH and QOS["corners"].advanced
     assert QOS["health"].congestion_control == zenoh.CongestionControl.DROP
 
@@ -306,7 +307,9 @@ def test_handler_exceptions_are_counted_and_the_service_keeps_running(router_end
     assert st.errors == 1 and st.handled == 2 and not consumer.exit_code
 
 
-def test_frames_ring_inbox_drops_oldest_under_a_slow_handler_and_counts_it(router_endpoint: str) -> None:
+def test_a_ring_inbox_drops_oldest_under_a_slow_handler_and_counts_it(router_endpoint: str) -> None:
+    from dataclasses import replace
+
     handled: list[int] = []
 
     def slow(msg: Message) -> None:
@@ -314,7 +317,7 @@ def test_frames_ring_inbox_drops_oldest_under_a_slow_handler_and_counts_it(route
         time.sleep(0.05)
 
     consumer = make("detect", router_endpoint)
-    consumer.subscribe("frames", slow)
+    consumer.subscribe("frames", slow, qos=replace(QOS["frames"], inbox="ring", capacity=2))
     producer = make("capture", router_endpoint)
     pub = producer.publisher("frames")
     img = np.zeros((480, 640), np.uint8)
@@ -414,3 +417,25 @@ def test_record_streams_lose_nothing_across_a_router_restart(router: RouterProce
         assert wait_until(lambda: len(got) >= n, 15.0), f"received {len(got)} of {n}"
     assert got == list(range(n))
     assert consumer.stats.streams["displacements"].gaps == 0
+
+
+def test_frames_are_not_dropped_under_a_slow_handler_the_fifo_pushes_back(router_endpoint: str) -> None:
+    handled: list[int] = []
+
+    def slow(msg: Message) -> None:
+        handled.append(m.frame_info(msg.batch).seq)
+        time.sleep(0.02)
+
+    consumer = make("detect", router_endpoint)
+    consumer.subscribe("frames", slow)
+    producer = make("capture", router_endpoint)
+    pub = producer.publisher("frames")
+    img = np.zeros((480, 640), np.uint8)
+    n = 30
+    with running(consumer), running(producer):
+        assert pub.wait_matching(5.0)
+        for i in range(n):
+            pub.put(m.frame_batch(img, i, i, "cam0"))
+        assert wait_until(lambda: len(handled) == n, 15.0)
+    st = consumer.stats.streams["frames"]
+    assert st.queue_dropped == 0 and handled == list(range(n))

@@ -105,8 +105,10 @@ _RECORDS = StreamQos(
 )
 
 QOS: dict[str, StreamQos] = {
-    "frames": _FRAMES,
-    "rois": replace(_FRAMES, capacity=4),
+    # frames and ROI frames: a bounded FIFO that pushes back on capture (BLOCK) so no accepted frame is dropped;
+    # a live camera then drops at the source, where it is counted. Thumbnails are best effort (ring).
+    "frames": replace(_FRAMES, inbox="fifo", capacity=4),
+    "rois": replace(_FRAMES, inbox="fifo", capacity=8),
     "thumbnails": replace(_FRAMES, capacity=4),
     "roi_requests": replace(_RECORDS, cache_samples=16, capacity=64),
     "corners": _RECORDS,

@@ -1,0 +1,185 @@
+"""The system as users run it: a router and the services as real processes on loopback, real Parquet read back by
+DuckDB, a real .rrd read back by rerun's own reader. No mocks."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import duckdb
+import numpy as np
+import polars as pl
+import pytest
+
+from bridgecam.schemas.site import load_site, parse_site
+from bridgecam.services.supervisor import free_port
+from bridgecam.sim.export import export_scenario
+
+pytestmark = pytest.mark.timeout(240)
+
+PY = sys.executable
+ENV = {**os.environ, "CI": "1", "BRIDGECAM_LOG": "INFO"}
+
+
+def _bc(*args: str, timeout: float = 180, check: bool = True) -> subprocess.CompletedProcess[str]:
+    p = subprocess.run([PY, "-m", "bridgecam.cli", *args], capture_output=True, text=True, timeout=timeout, env=ENV)
+    if check and p.returncode != 0:
+        raise AssertionError(f"bridgecam {' '.join(args)} exited {p.returncode}\n{p.stdout[-3000:]}\n{p.stderr[-3000:]}")
+    return p
+
+
+def _displacements(root: Path):
+    return duckdb.sql(
+        f"select * from read_parquet('{root}/stream=displacements/**/*.parquet', hive_partitioning=true)"
+    ).pl()
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Eight frames of the bridge model exported as PNGs, with a folder-source site config."""
+    out = tmp_path_factory.mktemp("rec")
+    export_scenario("bridge-model", out / "frames", frames=8)
+    site = load_site(out / "frames" / "site.toml")
+    data = site.model_dump(mode="json", exclude_none=True)
+    data["source"] = {"kind": "folder", "path": str(out / "frames"), "pace": "fast"}
+    data["compensation"]["also_compute"] = ["paper"]
+    (out / "site.toml").write_text(parse_site(data).to_toml())
+    return out
+
+
+def _run_site(site: Path, work: Path, *extra: str) -> Path:
+    port = free_port()
+    _bc(
+        "run", str(site), "--router", f"tcp/127.0.0.1:{port}", "--exit-when-done", "--root", str(work / "store"),
+        "--sink", f"rrd:{work / 'view.rrd'}", "--logs", str(work / "logs"), *extra,
+    )
+    return work / "store"
+
+
+def test_demo_runs_router_and_five_services_and_accounts_for_every_frame(tmp_path: Path) -> None:
+    p = _bc("demo", "--seconds", "1", "--out", str(tmp_path / "demo"), timeout=200)
+    assert "60 of 60 frames processed, 0 lost, 0 duplicate rows" in p.stdout, p.stdout
+    df = _displacements(tmp_path / "demo" / "store")
+    # every frame, target and method exactly once
+    assert df.height == 60 * 5 * 3
+    assert df.group_by(["seq", "target_id", "unit_id", "method"]).len()["len"].max() == 1
+    assert sorted(df["seq"].unique().to_list()) == list(range(60))
+    assert set(df["method"].to_list()) == {"full_pose", "paper", "none"}
+    meas = df.filter((pl.col("role") == "measuring") & (pl.col("method") == "full_pose"))
+    raw = df.filter((pl.col("role") == "measuring") & (pl.col("method") == "none"))
+    assert meas["sigma_dx_mm"].abs().max() < 1.0
+    assert meas["dx_mm"].is_finite().all() and raw["dx_mm"].std() > 0
+    # the .rrd passes rerun's own reader and holds the image, corner and series entities
+    import rerun as rr
+
+    rrd = tmp_path / "demo" / "bridgecam.rrd"
+    reader = rr.chunk.RrdReader(str(rrd))
+    cols = " ".join(str(c) for c in reader.store().schema())
+    assert "EncodedImage" in cols or "Image" in cols
+    assert "Points2D" in cols and "Scalars" in cols
+    verify = subprocess.run([str(Path(PY).parent / "rerun"), "rrd", "verify", str(rrd)], capture_output=True, env=ENV)
+    assert verify.returncode == 0, verify.stderr
+
+
+def test_region_of_interest_mode_gives_the_same_displacements_as_full_frames(recorded: Path, tmp_path: Path) -> None:
+    full = _displacements(_run_site(recorded / "site.toml", tmp_path / "full"))
+    roi = _displacements(_run_site(recorded / "site.toml", tmp_path / "roi", "--roi"))
+    key = ["seq", "target_id", "unit_id", "method"]
+    full = full.sort(key)
+    roi = roi.sort(key)
+    assert full.height == roi.height == 8 * 5 * 2
+    assert full.select(key).equals(roi.select(key))
+    for col in ("dx_mm", "dy_mm", "raw_dx_mm", "raw_dy_mm"):
+        np.testing.assert_allclose(roi[col].to_numpy(), full[col].to_numpy(), atol=1e-4, equal_nan=True)
+
+
+def test_pier_and_central_routers_linked_carry_regions_of_interest_to_the_central_services(
+    recorded: Path, tmp_path: Path
+) -> None:
+    pier, central = free_port(), free_port()
+    site = str(recorded / "site.toml")
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    procs: dict[str, subprocess.Popen[bytes]] = {}
+
+    def start(name: str, *args: str) -> None:
+        f = open(logs / f"{name}.log", "wb")  # noqa: SIM115
+        procs[name] = subprocess.Popen([PY, "-m", "bridgecam.cli", *args], stdout=f, stderr=subprocess.STDOUT, env=ENV)
+
+    try:
+        start("router-central", "router", "--listen", f"tcp/127.0.0.1:{central}")
+        time.sleep(0.5)
+        start("router-pier", "router", "--listen", f"tcp/127.0.0.1:{pier}", "--connect", f"tcp/127.0.0.1:{central}")
+        time.sleep(0.5)
+        c = ["--connect", f"tcp/127.0.0.1:{central}"]
+        start("store", "store", site, *c, "--root", str(tmp_path / "store"), "--commit-s", "1")
+        start("compensate", "compensate", site, *c)
+        start("detect", "detect", site, *c)
+        start("capture", "capture", site, "--connect", f"tcp/127.0.0.1:{pier}", "--roi")
+        assert procs["capture"].wait(timeout=120) == 0
+        time.sleep(3.0)
+    finally:
+        for name in ("capture", "detect", "compensate", "store", "router-pier", "router-central"):
+            p = procs.get(name)
+            if p is not None and p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+                try:
+                    p.wait(timeout=20)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                time.sleep(0.3)
+    for name in ("detect", "compensate", "store"):
+        assert procs[name].returncode == 0, (logs / f"{name}.log").read_text()[-3000:]
+    df = _displacements(tmp_path / "store")
+    assert sorted(df["seq"].unique().to_list()) == list(range(8))
+    assert df.group_by(["seq", "target_id", "unit_id", "method"]).len()["len"].max() == 1
+
+
+def test_a_crashed_service_is_restarted_and_the_restart_is_stored_as_an_event(recorded: Path, tmp_path: Path) -> None:
+    port = free_port()
+    logs = tmp_path / "logs"
+    proc = subprocess.Popen(
+        [PY, "-m", "bridgecam.cli", "run", str(recorded / "site.toml"), "--router", f"tcp/127.0.0.1:{port}",
+         "--root", str(tmp_path / "store"), "--sink", f"rrd:{tmp_path / 'v.rrd'}", "--logs", str(logs), "--pace",
+         "realtime", "--no-view"],
+        env=ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        pid = None
+        while time.monotonic() < deadline and pid is None:
+            time.sleep(0.5)
+            out = subprocess.run(["pgrep", "-f", f"bridgecam.cli compensate {recorded / 'site.toml'}"],
+                                 capture_output=True, text=True)
+            pids = [int(x) for x in out.stdout.split()]
+            pid = pids[0] if pids else None
+        assert pid is not None, "compensate never started"
+        time.sleep(2.0)
+        os.kill(pid, signal.SIGKILL)
+        time.sleep(6.0)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 0, out[-3000:]
+    ev = duckdb.sql(
+        f"select kind, subject, message from read_parquet('{tmp_path}/store/stream=events/**/*.parquet', "
+        f"hive_partitioning=true)"
+    ).fetchall()
+    restarts = [e for e in ev if e[0] == "service_restarted" and e[1] == "compensate"]
+    assert restarts, ev
+
+
+def test_process_offline_writes_the_same_numbers_as_the_services(recorded: Path, tmp_path: Path) -> None:
+    _bc("process", str(recorded / "site.toml"), "--source", str(recorded / "frames"), "--out", str(tmp_path / "off"))
+    off = pl.read_parquet(tmp_path / "off" / "displacements.parquet")
+    live = _displacements(_run_site(recorded / "site.toml", tmp_path / "live"))
+    key = ["seq", "target_id", "unit_id", "method"]
+    off = off.sort(key)
+    live = live.sort(key)
+    assert off.height == live.height == 8 * 5 * 2
+    np.testing.assert_allclose(off["dx_mm"].to_numpy(), live["dx_mm"].to_numpy(), atol=1e-9, equal_nan=True)
+    np.testing.assert_allclose(off["dy_mm"].to_numpy(), live["dy_mm"].to_numpy(), atol=1e-9, equal_nan=True)
