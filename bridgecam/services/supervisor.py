@@ -32,7 +32,8 @@ def free_port() -> int:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_service_arguments(p)
     p.add_argument("--router", default=None, metavar="ENDPOINT",
-                   help="also start a router listening here (e.g. tcp/127.0.0.1:7447) and connect everything to it")
+                   help="also start a router listening here and connect everything to it "
+                   "(default when --connect is not given: tcp/127.0.0.1:7447)")
     p.add_argument("--roi", action="store_true", help="capture publishes regions of interest instead of full frames")
     p.add_argument("--sink", default="rrd:data/bridgecam.rrd", help="view sink (see bridgecam view --help)")
     p.add_argument("--root", default="data/store", help="store root (local path or s3://bucket/prefix)")
@@ -93,8 +94,8 @@ def run(args: argparse.Namespace) -> int:
     elif args.connect:
         endpoint = args.connect[0]
     else:
-        print("error: give --connect ENDPOINT (a running router) or --router ENDPOINT (start one)")
-        return EXIT_CONFIG
+        args.router = "tcp/127.0.0.1:7447"
+        return run(args)  # no router given: start one on the default loopback port
     return supervise(site, args, endpoint, logs, router_proc)
 
 
