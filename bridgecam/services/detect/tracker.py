@@ -120,15 +120,16 @@ class Tracker:
     def rois(self) -> list[tuple[str, int, int, int, int]]:
         """Regions ``(target_id, x0, y0, w, h)`` wanted from capture for the next frame (clipped to the image).
 
-        A tracked target asks for its plate around the predicted corners plus ``search_margin_px`` (room for the
-        jump search); a lost target for its search region; a target never acquired and without a configured
+        A tracked target asks for its two corner-fit windows around the predicted corners plus ``roi_margin_px``
+        (a larger jump costs one frame: the target is LOST, then found again in its search region); a lost target
+        for its search region; a target never acquired and without a configured
         position for the whole frame.
         """
         out: list[tuple[str, int, int, int, int]] = []
         for tr in self._tracks.values():
             if tr.tracking and tr.corners is not None and tr.ref_spacing_px is not None:
                 pred = tr.corners + tr.velocity
-                m = tr.ref_spacing_px + self.detect.search_margin_px
+                m = self._half_window(tr.ref_spacing_px) + 2 + self.detect.roi_margin_px
                 region = _bbox_region(pred, m, m, self.shape_hw)
             else:
                 region = self._search_region(tr)
