@@ -8,6 +8,7 @@ are sent (or the whole frame when a target has no configured position).
 from __future__ import annotations
 
 import logging
+import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -86,6 +87,8 @@ class Producer:
             self._scene = get_scenario(site.source.scenario)
             self.n_frames = self._scene.n_frames if n_frames is None else min(n_frames, self._scene.n_frames)
             self._seed = seed
+            # synthetic capture times start now (the scene's own clock is relative), like a live camera's
+            self._t_offset_ns = time.time_ns() - int(self._scene.t_ns(0))
         else:
             self._it = open_source(site, n_frames)
             self.n_frames = n_frames if n_frames is not None else -1
@@ -132,7 +135,7 @@ class Producer:
         self._i += 1
         self.frames += 1
         scene = self._scene
-        t = int(scene.t_ns(i))
+        t = int(scene.t_ns(i)) + self._t_offset_ns
         rng = np.random.default_rng([self._seed, 7919, i])
         if not self.roi:
             return Captured(i, t, image=scene.render(i, rng=rng))
