@@ -18,6 +18,12 @@ and only edges closer than ``cut_sigma * sigma`` to ``p`` contribute. Pixel inte
 Gauss-Legendre rule on the (smooth) blurred field; no sampling lattice is aligned to the edges and no
 already-integrated image is blurred (both bias corner positions by 0.005-0.02 px).
 
+Implementation (numba): one kernel per polygon walks the pixels of its footprint and, per pixel, only the edges
+within the cut, summing the Gauss-Legendre nodes in place. Along an edge, away from its ends, every node's term
+is ``Phi(-h/sigma)`` and the node sum collapses to a short Hermite series in the pixel centre's distance (exact
+to ~1e-16, :func:`_band_coefficients`); only pixels near a vertex evaluate Owen's T per node (:func:`owens_t`,
+Gauss-Legendre on its defining integral, equal to ``scipy.special.owens_t`` to ~2e-16).
+
 Noise model: Gaussian read noise, shot noise with variance ``gain * signal``, then rounding and clipping to 0..255.
 """
 
@@ -28,9 +34,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
 
+import numba as nb
 import numpy as np
-from numpy.typing import NDArray
-from scipy.special import ndtr, owens_t
+from numpy.typing import ArrayLike, NDArray
 
 F64 = NDArray[np.float64]
 
@@ -39,6 +45,9 @@ CUT_SIGMA = 7.0
 
 MIN_BLUR_SIGMA_PX = 0.15
 """Smallest supported PSF sigma; below it the Gauss-Legendre order needed grows without bound."""
+
+_HALF_DIAG_PX = 0.7072
+"""Just over half a pixel diagonal: no Gauss-Legendre node is farther than this from its pixel centre."""
 
 
 class RenderError(ValueError):
@@ -181,10 +190,14 @@ def _gl_offsets(n: int) -> tuple[F64, F64]:
 
 def _ccw(poly: F64) -> F64:
     """The polygon with counter-clockwise orientation in the (x right, y down) frame's cross-product sense."""
+    if not np.all(np.isfinite(poly)):
+        raise RenderError("polygon vertices must be finite")
     x, y = poly[:, 0], poly[:, 1]
     area2 = float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
     if area2 == 0.0:
         raise RenderError("degenerate polygon (zero area)")
+    if np.any(np.all(poly == np.roll(poly, -1, axis=0), axis=1)):
+        raise RenderError("degenerate polygon (repeated vertex)")
     return poly if area2 > 0 else poly[::-1].copy()
 
 
@@ -194,40 +207,340 @@ def polygon_area_px2(poly: F64) -> float:
     return 0.5 * abs(float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y)))
 
 
-def _owen_tail(h_s: F64, l_px: F64, h_px: F64, sigma: float, cut: float) -> F64:
-    """``T(h_s, l/h)``, with the closed form ``sign(l) * Phi(-h_s)/2`` once ``|l| / sigma`` exceeds ``cut``."""
-    out = np.sign(l_px) * 0.5 * ndtr(-h_s)
-    m = np.abs(l_px) < cut * sigma
-    if np.any(m):
-        out[m] = owens_t(h_s[m], l_px[m] / h_px[m])
+# ---------------------------------------------------------------------------------------------- Owen's T
+# T(h, a) = (1/2 pi) int_0^a exp(-h^2 (1 + x^2) / 2) / (1 + x^2) dx. For 0 <= a <= 1 the integrand is entire in
+# h and analytic in x except for the poles at x = +-i, so a Gauss-Legendre rule on [-a, a] (even integrand: half
+# the nodes) converges geometrically, the faster the smaller a. The rule for a in ((i-1)/10, i/10] has
+# _OT_RULE_M[i-1] positive nodes, enough for an absolute error at the rounding level (~1e-16) for every h >= 0
+# (found on a dense grid against scipy.special.owens_t; tests repeat the comparison).
+_INV_2PI = 1.0 / (2.0 * math.pi)
+_INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
+_INV_SQRT2 = 1.0 / math.sqrt(2.0)
+_OT_RULE_M = np.array([3, 4, 5, 6, 7, 8, 8, 9, 10, 11], dtype=np.int64)
+
+
+def _owen_rules(ms: NDArray[np.int64]) -> tuple[NDArray[np.int64], F64, F64]:
+    """Start index per rule, squared positive nodes and weights / (2 pi) of the ``2m``-point Gauss-Legendre
+    rules on [-1, 1], concatenated."""
+    start, x2, wt = [], [], []
+    k = 0
+    for m in ms:
+        x, w = np.polynomial.legendre.leggauss(2 * int(m))
+        start.append(k)
+        x2.append(x[m:] ** 2)
+        wt.append(w[m:] * _INV_2PI)
+        k += int(m)
+    return np.array(start, dtype=np.int64), np.concatenate(x2), np.concatenate(wt)
+
+
+_OT_START, _OT_X2, _OT_W = _owen_rules(_OT_RULE_M)
+
+
+@nb.njit(cache=True, fastmath=False, inline="always")
+def _norm_sf(x: float) -> float:
+    """Standard normal upper tail ``Phi(-x) = erfc(x / sqrt 2) / 2`` (accurate far into the tail)."""
+    return 0.5 * math.erfc(x * _INV_SQRT2)
+
+
+@nb.njit(cache=True, fastmath=False)
+def _owens_t_unit(h: float, a: float) -> float:
+    """``T(h, a)`` for ``0 <= a <= 1``: a Gauss-Legendre rule on the defining integral, its order set by ``a``."""
+    i = min(max(math.ceil(a * 10.0) - 1, 0), 9)
+    k0 = _OT_START[i]
+    nhh = -0.5 * h * h
+    aa = a * a
+    s = 0.0
+    for k in range(k0, k0 + _OT_RULE_M[i]):
+        r = 1.0 + aa * _OT_X2[k]
+        s += _OT_W[k] * math.exp(nhh * r) / r
+    return a * s
+
+
+@nb.njit(cache=True, fastmath=False)
+def _owens_t_q(h: float, a: float, q_h: float) -> float:
+    """Owen's T ``T(h, a)`` for any real ``h, a``; ``q_h`` is ``Phi(-|h|)`` when the caller has it, else < 0.
+
+    ``T(-h, a) = T(h, a)``, ``T(h, -a) = -T(h, a)``, and for ``a > 1``, ``h >= 0``
+    ``T(h, a) = [Phi(-h) + Phi(-a h)] / 2 - Phi(-h) Phi(-a h) - T(a h, 1/a)`` (Owen 1956).
+    """
+    if math.isnan(h) or math.isnan(a):
+        return math.nan
+    h = abs(h)
+    fa = abs(a)
+    if math.isinf(h):
+        res = 0.0
+    elif fa <= 1.0:
+        res = _owens_t_unit(h, fa)
+    else:
+        qh = q_h if q_h >= 0.0 else _norm_sf(h)
+        if math.isinf(fa):
+            res = 0.5 * qh
+        else:
+            lam = fa * h
+            ql = _norm_sf(lam)
+            res = 0.5 * (qh + ql) - qh * ql - _owens_t_unit(lam, 1.0 / fa)
+    return -res if a < 0.0 else res
+
+
+@nb.njit(cache=True, fastmath=False)
+def _owens_t_array(h: F64, a: F64) -> F64:
+    """Elementwise :func:`_owens_t_q` over two equal-length 1-d arrays."""
+    out = np.empty(h.size)
+    for i in range(h.size):
+        out[i] = _owens_t_q(h[i], a[i], -1.0)
     return out
 
 
-def _edge_correction(P: F64, a: F64, b: F64, sigma: float, cut: float) -> tuple[F64, NDArray[np.bool_]]:
-    """Owen's-T term of one directed edge ``a -> b`` (ccw polygon) at points ``P (N,2)``; also ``hs >= 0``.
+def owens_t(h: ArrayLike, a: ArrayLike) -> F64:
+    """Owen's T function, elementwise with broadcasting (drop-in for ``scipy.special.owens_t``, float64).
 
-    Returns ``(corr, on_inner_side)``: the blurred indicator is ``w - sum_edges corr``.
+    ``T(h, a)`` is the probability that ``X > h`` and ``0 < Y < a X`` for independent standard normals; the
+    Gaussian mass of a right triangle with its apex at the Gaussian's centre is ``atan(a)/(2 pi) - T(h, a)``
+    (module docstring). Absolute error ~1e-16 (tests compare with scipy on a dense grid).
     """
-    d = b - a
-    length = float(np.hypot(d[0], d[1]))
-    u = d / length
-    rx, ry = P[:, 0] - a[0], P[:, 1] - a[1]
-    t = rx * u[0] + ry * u[1]
-    hs = u[0] * ry - u[1] * rx  # > 0 on the polygon's inner side for ccw orientation
+    hb, ab = np.broadcast_arrays(np.asarray(h, dtype=np.float64), np.asarray(a, dtype=np.float64))
+    out = _owens_t_array(np.ascontiguousarray(hb).ravel(), np.ascontiguousarray(ab).ravel())
+    return out.reshape(hb.shape)
+
+
+# ---------------------------------------------------------------------------------------------- kernels
+@nb.njit(cache=True, fastmath=False, inline="always")
+def _edge_term(
+    px: float, py: float, ax: float, ay: float, dx: float, dy: float, length: float, ux: float, uy: float,
+    sigma: float, cut_px: float,
+) -> tuple[float, bool]:  # fmt: skip
+    """Owen's-T term of the directed edge ``a -> a + d`` (ccw polygon) at point ``p``, and whether ``p`` is on its
+    inner side.
+
+    The term is ``s * (T(h/sigma, l_b/h) - T(h/sigma, l_a/h))`` with ``h`` the distance to the edge's line, ``l_a``
+    and ``l_b`` the signed offsets of the edge's ends from the foot of the perpendicular and ``s = +1`` on the inner
+    side; 0 when the segment is farther than ``cut_px``. ``T(h/sigma, l/h)`` becomes its limit
+    ``sign(l) Phi(-h/sigma) / 2`` once ``|l| >= cut_px``. The blurred indicator is ``w - sum_edges term``.
+    """
+    rx = px - ax
+    ry = py - ay
+    t = rx * ux + ry * uy
+    hs = ux * ry - uy * rx  # > 0 on the polygon's inner side for ccw orientation
     inner = hs >= 0.0
-    h = np.abs(hs)
-    dseg = np.where(t < 0.0, np.hypot(rx, ry), np.where(t > length, np.hypot(rx - d[0], ry - d[1]), h))
-    m = dseg < cut * sigma
-    corr = np.zeros(len(P))
-    if np.any(m):
-        hm = np.maximum(h[m], 1e-12 * sigma)
-        hsig = hm / sigma
-        tm = t[m]
-        s = np.where(inner[m], 1.0, -1.0)
-        corr[m] = s * (_owen_tail(hsig, length - tm, hm, sigma, cut) - _owen_tail(hsig, -tm, hm, sigma, cut))
-    return corr, inner
+    h = abs(hs)
+    if t < 0.0:
+        dseg2 = rx * rx + ry * ry
+    elif t > length:
+        dseg2 = (rx - dx) * (rx - dx) + (ry - dy) * (ry - dy)
+    else:
+        dseg2 = h * h
+    if not dseg2 < cut_px * cut_px:
+        return 0.0, inner
+    hm = max(h, 1e-12 * sigma)
+    hsig = hm / sigma
+    lb = length - t
+    la = -t
+    exact_b = abs(lb) < cut_px
+    exact_a = abs(la) < cut_px
+    q = _norm_sf(hsig) if not (exact_b and exact_a) else -1.0  # Phi(-hsig): the tails, or T's a > 1 identity
+    if exact_b:
+        tb = _owens_t_q(hsig, lb / hm, q)
+    else:
+        tb = 0.5 * q if lb > 0.0 else -0.5 * q
+    if exact_a:
+        ta = _owens_t_q(hsig, la / hm, q)
+    else:
+        ta = 0.5 * q if la > 0.0 else -0.5 * q
+    return (tb - ta if inner else ta - tb), inner
 
 
+@nb.njit(cache=True, fastmath=False)
+def _edge_frame(poly: F64) -> F64:
+    """Per-edge constants ``(V, 8)``: ``ax, ay, dx, dy, length, ux, uy, |d|^2`` of edge ``k -> k+1``."""
+    V = poly.shape[0]
+    out = np.empty((V, 8))
+    for k in range(V):
+        j = (k + 1) % V
+        dx = poly[j, 0] - poly[k, 0]
+        dy = poly[j, 1] - poly[k, 1]
+        length = math.hypot(dx, dy)
+        out[k, 0] = poly[k, 0]
+        out[k, 1] = poly[k, 1]
+        out[k, 2] = dx
+        out[k, 3] = dy
+        out[k, 4] = length
+        out[k, 5] = dx / length
+        out[k, 6] = dy / length
+        out[k, 7] = dx * dx + dy * dy
+    return out
+
+
+@nb.njit(cache=True, fastmath=False)
+def _blurred_points(P: F64, poly: F64, sigma: float, cut: float) -> F64:
+    """Kernel of :func:`blurred_polygon`: ``w(p) - sum_edges term_e(p)`` at each point."""
+    E = _edge_frame(poly)
+    V = E.shape[0]
+    cut_px = cut * sigma
+    out = np.empty(P.shape[0])
+    for i in range(P.shape[0]):
+        inside = True
+        corr = 0.0
+        for e in range(V):
+            c, inner = _edge_term(P[i, 0], P[i, 1], E[e, 0], E[e, 1], E[e, 2], E[e, 3], E[e, 4], E[e, 5], E[e, 6],
+                                  sigma, cut_px)  # fmt: skip
+            inside &= inner
+            corr += c
+        out[i] = (1.0 if inside else 0.0) - corr
+    return out
+
+
+_BAND_MAX_TERMS = 30
+"""Most even Taylor terms used for an edge's band pixels; edges needing more (very small blur) use the nodes."""
+
+_BAND_TOL = 1e-18
+"""Bound on the first neglected Taylor term of a band pixel's node sum (coverage units)."""
+
+
+@nb.njit(cache=True, fastmath=False)
+def _band_coefficients(E: F64, off: F64, wts: F64, sigma: float) -> tuple[F64, NDArray[np.int64]]:
+    """Per-edge Taylor coefficients ``c_j = sum_k w_k d_k^(2j) / (2j)!`` of the nodes' normal offsets.
+
+    ``d_k = n . off_k / sigma`` with ``n`` the edge's inner unit normal. Inside an edge's band (every node of the
+    pixel within the cut of the edge's line and farther than the cut from both ends) the node sum of the edge's
+    term is ``sum_k w_k Phi(-(x + d_k))`` with ``x`` the pixel centre's signed distance in sigma; expanding
+    ``Phi(-(x + d)) = Phi(-x) + phi(x) sum_n He_(n-1)(x) (-d)^n / n!`` (Hermite polynomials) and using the nodes'
+    point symmetry (odd moments vanish) gives ``W Phi(-x) + phi(x) sum_j He_(2j-1)(x) c_j``. The number of terms
+    ``J`` per edge follows from Cramer's bound ``|He_n(x)| exp(-x^2/4) <= 1.0865 sqrt(n!)``; ``J = -1`` (no band
+    shortcut) when more than :data:`_BAND_MAX_TERMS` would be needed.
+    """
+    V = E.shape[0]
+    coef = np.zeros((V, _BAND_MAX_TERMS + 1))
+    nterms = np.full(V, -1, dtype=np.int64)
+    for e in range(V):
+        nx = -E[e, 6]
+        ny = E[e, 5]
+        dmax = 0.0
+        for k in range(wts.shape[0]):
+            dmax = max(dmax, abs(nx * off[k, 0] + ny * off[k, 1]) / sigma)
+        J = -1
+        for j in range(1, _BAND_MAX_TERMS + 2):
+            n = 2 * j
+            # bound on the n-th term: 1.0865/sqrt(2 pi) sqrt((n-1)!) dmax^n / n!
+            lg = math.log(0.4335) + 0.5 * math.lgamma(n) - math.lgamma(n + 1.0)
+            lg += n * math.log(dmax) if dmax > 0.0 else -math.inf
+            if lg < math.log(_BAND_TOL):
+                J = j - 1
+                break
+        if J < 0:
+            continue  # too many terms needed: nodes only
+        fact = 1.0
+        for j in range(1, J + 1):
+            fact *= (2 * j - 1) * (2 * j)
+            s = 0.0
+            for k in range(wts.shape[0]):
+                d = (nx * off[k, 0] + ny * off[k, 1]) / sigma
+                s += wts[k] * d ** (2 * j)
+            coef[e, j] = s / fact
+        nterms[e] = J
+    return coef, nterms
+
+
+@nb.njit(cache=True, fastmath=False, inline="always")
+def _band_sum(x: float, coef: F64, e: int, J: int, w_sum: float) -> float:
+    """``W Phi(-x) + phi(x) sum_{j=1..J} He_(2j-1)(x) c_j`` (see :func:`_band_coefficients`)."""
+    he_prev = 1.0  # He_(m-1)
+    he = x  # He_m, m odd
+    s = 0.0
+    m = 1
+    for j in range(1, J + 1):
+        s += he * coef[e, j]
+        he_even = x * he - m * he_prev  # He_(m+1) = x He_m - m He_(m-1)
+        he_prev = he_even
+        he = x * he_even - (m + 1) * he
+        m += 2
+    return w_sum * _norm_sf(x) + math.exp(-0.5 * x * x) * _INV_SQRT_2PI * s
+
+
+@nb.njit(cache=True, fastmath=False)
+def _coverage_kernel(
+    poly: F64, ox: float, oy: float, r0: int, r1: int, c0: int, c1: int, off: F64, wts: F64, sigma: float,
+    cut: float,
+) -> F64:  # fmt: skip
+    """Kernel of :func:`polygon_coverage` on rows ``r0:r1``, columns ``c0:c1`` (pixel centre ``(ox + c, oy + r)``).
+
+    Per pixel: the winding number at the centre, or its node average where an edge passes within a half
+    diagonal; minus, for each edge whose segment is within ``cut * sigma + sqrt(2)/2`` of the centre, the node
+    average of that edge's Owen's-T term.
+    """
+    E = _edge_frame(poly)
+    V = E.shape[0]
+    n_nodes = wts.shape[0]
+    cut_px = cut * sigma
+    near2 = (cut_px + _HALF_DIAG_PX) ** 2
+    coef, nterms = _band_coefficients(E, off, wts, sigma)
+    w_sum = 0.0
+    for k in range(n_nodes):
+        w_sum += wts[k]
+    cov = np.empty((r1 - r0, c1 - c0))
+    dist2 = np.empty(V)
+    for r in range(r0, r1):
+        Y = oy + r
+        for c in range(c0, c1):
+            X = ox + c
+            inside = True
+            dmin2 = np.inf
+            for e in range(V):
+                rx = X - E[e, 0]
+                ry = Y - E[e, 1]
+                if E[e, 5] * ry - E[e, 6] * rx < 0.0:
+                    inside = False
+                s = min(max((rx * E[e, 2] + ry * E[e, 3]) / E[e, 7], 0.0), 1.0)
+                qx = rx - s * E[e, 2]
+                qy = ry - s * E[e, 3]
+                d2 = qx * qx + qy * qy
+                dist2[e] = d2
+                dmin2 = min(dmin2, d2)
+            v = 1.0 if inside else 0.0
+            if dmin2 < _HALF_DIAG_PX * _HALF_DIAG_PX:
+                v = 0.0  # an edge crosses the pixel: integrate the winding number on the nodes
+                for k in range(n_nodes):
+                    nx = X + off[k, 0]
+                    ny = Y + off[k, 1]
+                    ins = True
+                    for e in range(V):
+                        if not E[e, 5] * (ny - E[e, 1]) - E[e, 6] * (nx - E[e, 0]) >= 0.0:
+                            ins = False
+                            break
+                    if ins:
+                        v += wts[k]
+            for e in range(V):
+                if not dist2[e] < near2:
+                    continue
+                J = nterms[e]
+                if J >= 0:
+                    rx = X - E[e, 0]
+                    ry = Y - E[e, 1]
+                    hc = E[e, 5] * ry - E[e, 6] * rx
+                    tc = rx * E[e, 5] + ry * E[e, 6]
+                    m = _HALF_DIAG_PX  # every node within m of the centre: all in the band or none
+                    if abs(hc) + m < cut_px and tc - m >= cut_px and tc + m <= E[e, 4] - cut_px:
+                        # band pixel: every node's term is sign * Phi(-|h|/sigma) = Phi(-h/sigma) - [h < 0]
+                        g = _band_sum(hc / sigma, coef, e, J, w_sum)
+                        if abs(hc) < _HALF_DIAG_PX:
+                            for k in range(n_nodes):
+                                hk = E[e, 5] * (Y + off[k, 1] - E[e, 1]) - E[e, 6] * (X + off[k, 0] - E[e, 0])
+                                if hk < 0.0:
+                                    g -= wts[k]
+                        elif hc < 0.0:
+                            g -= w_sum
+                        v -= g
+                        continue
+                acc = 0.0
+                for k in range(n_nodes):
+                    term, _ = _edge_term(X + off[k, 0], Y + off[k, 1], E[e, 0], E[e, 1], E[e, 2], E[e, 3], E[e, 4],
+                                         E[e, 5], E[e, 6], sigma, cut_px)  # fmt: skip
+                    acc += wts[k] * term
+                v -= acc
+            cov[r - r0, c - c0] = v
+    return cov
+
+
+# ---------------------------------------------------------------------------------------------- exact blur
 def blurred_polygon(points_xy: F64, poly_xy: F64, sigma: float, cut: float = CUT_SIGMA) -> F64:
     """Gaussian-blurred indicator of a convex polygon at points, exact (Owen's T decomposition).
 
@@ -246,23 +559,11 @@ def blurred_polygon(points_xy: F64, poly_xy: F64, sigma: float, cut: float = CUT
     -------
     (N,) float64 in [0, 1].
     """
-    P = np.asarray(points_xy, dtype=np.float64).reshape(-1, 2)
-    poly = _ccw(np.asarray(poly_xy, dtype=np.float64).reshape(-1, 2))
-    inside = np.ones(len(P), dtype=bool)
-    corr = np.zeros(len(P))
-    for k in range(len(poly)):
-        c, inner = _edge_correction(P, poly[k], poly[(k + 1) % len(poly)], sigma, cut)
-        inside &= inner
-        corr += c
-    return inside.astype(np.float64) - corr
-
-
-def _segment_distance(X: F64, Y: F64, a: F64, b: F64) -> F64:
-    """Distance from points (any shape) to the segment ``a b``."""
-    d = b - a
-    rx, ry = X - a[0], Y - a[1]
-    t = np.clip((rx * d[0] + ry * d[1]) / float(d @ d), 0.0, 1.0)
-    return np.hypot(rx - t * d[0], ry - t * d[1])
+    if not (sigma > 0.0 and math.isfinite(sigma)):
+        raise RenderError(f"sigma must be positive and finite (got {sigma})")
+    P = np.ascontiguousarray(np.asarray(points_xy, dtype=np.float64).reshape(-1, 2))
+    poly = np.ascontiguousarray(_ccw(np.asarray(poly_xy, dtype=np.float64).reshape(-1, 2)))
+    return _blurred_points(P, poly, float(sigma), float(cut))
 
 
 def polygon_coverage(
@@ -281,10 +582,10 @@ def polygon_coverage(
     ``n_gl x n_gl`` Gauss-Legendre rule: ``w`` only at pixels an edge crosses, each edge's Owen's-T term only at
     pixels within ``cut * sigma + sqrt(2)/2`` of that edge (everywhere else it is below ``Phi(-cut)``).
     """
-    if not sigma >= MIN_BLUR_SIGMA_PX:
-        raise RenderError(f"blur_sigma_px must be >= {MIN_BLUR_SIGMA_PX} (got {sigma})")
-    poly = _ccw(np.asarray(poly_xy, dtype=np.float64).reshape(-1, 2))
-    ox, oy = origin_xy_px
+    if not (sigma >= MIN_BLUR_SIGMA_PX and math.isfinite(sigma)):
+        raise RenderError(f"blur_sigma_px must be finite and >= {MIN_BLUR_SIGMA_PX} (got {sigma})")
+    poly = np.ascontiguousarray(_ccw(np.asarray(poly_xy, dtype=np.float64).reshape(-1, 2)))
+    ox, oy = float(origin_xy_px[0]), float(origin_xy_px[1])
     H, W = shape_hw
     margin = cut * sigma + 1.0
     c0 = max(0, int(math.floor(poly[:, 0].min() - margin - ox)))
@@ -293,34 +594,9 @@ def polygon_coverage(
     r1 = min(H, int(math.ceil(poly[:, 1].max() + margin - oy)) + 1)
     if c0 >= c1 or r0 >= r1:
         return None
-    xs = ox + np.arange(c0, c1, dtype=np.float64)
-    ys = oy + np.arange(r0, r1, dtype=np.float64)
-    X, Y = np.meshgrid(xs, ys, indexing="xy")
     n = gauss_legendre_order(sigma) if n_gl is None else int(n_gl)
     off, wts = _gl_offsets(n)
-    edges = [(poly[k], poly[(k + 1) % len(poly)]) for k in range(len(poly))]
-    cov = np.ones(X.shape)
-    dist = []
-    for a, b in edges:
-        u = (b - a) / np.hypot(*(b - a))
-        cov[(u[0] * (Y - a[1]) - u[1] * (X - a[0])) < 0.0] = 0.0
-        dist.append(_segment_distance(X, Y, a, b))
-    # pixels an edge passes through: integrate the winding number on the nodes
-    crossed = np.minimum.reduce(dist) < 0.7072
-    if np.any(crossed):
-        nodes = (np.column_stack([X[crossed], Y[crossed]])[:, None, :] + off[None, :, :]).reshape(-1, 2)
-        inside = np.ones(len(nodes), dtype=bool)
-        for a, b in edges:
-            u = (b - a) / np.hypot(*(b - a))
-            inside &= (u[0] * (nodes[:, 1] - a[1]) - u[1] * (nodes[:, 0] - a[0])) >= 0.0
-        cov[crossed] = inside.reshape(-1, len(wts)).astype(np.float64) @ wts
-    for (a, b), de in zip(edges, dist):
-        near = de < cut * sigma + 0.7072
-        if not np.any(near):
-            continue
-        nodes = (np.column_stack([X[near], Y[near]])[:, None, :] + off[None, :, :]).reshape(-1, 2)
-        corr, _ = _edge_correction(nodes, a, b, sigma, cut)
-        cov[near] -= corr.reshape(-1, len(wts)) @ wts
+    cov = _coverage_kernel(poly, ox, oy, r0, r1, c0, c1, off, wts, float(sigma), float(cut))
     return slice(r0, r1), slice(c0, c1), cov
 
 
