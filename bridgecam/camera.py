@@ -40,6 +40,8 @@ class CameraModel:
     height_px: int
     _tilt: F64 = field(init=False, repr=False, compare=False)
     _tilt_inv: F64 = field(init=False, repr=False, compare=False)
+    _lens: bool = field(init=False, repr=False, compare=False)
+    _fast: tuple[F64, ...] = field(init=False, repr=False, compare=False)  # constants of project_with_jacobian
 
     def __post_init__(self) -> None:
         K = np.asarray(self.K, dtype=np.float64).reshape(3, 3)
@@ -51,6 +53,10 @@ class CameraModel:
         tilt = tilt_matrix(dist[12], dist[13])
         object.__setattr__(self, "_tilt", tilt)
         object.__setattr__(self, "_tilt_inv", np.linalg.inv(tilt))
+        object.__setattr__(self, "_lens", bool(np.any(dist[:12] != 0.0)))
+        fast = (tilt[:, :2].T.copy(), tilt[:, 2].copy(), tilt[:2, :2].copy(), tilt[2, :2].copy(),
+                np.array([K[0, 0], K[1, 1]]), np.array([K[0, 2], K[1, 2]]))  # fmt: skip
+        object.__setattr__(self, "_fast", fast)
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -170,3 +176,54 @@ class CameraModel:
             d[k] = eps_m
             jac[:, :, k] = (self.project(p + d) - self.project(p - d)) / (2 * eps_m)
         return jac
+
+    def _distort_with_jacobian(self, xy: F64) -> tuple[F64, F64]:
+        """:meth:`distort_normalized` ``(N,2)`` and its analytic Jacobian ``d(x_d, y_d)/d(x, y)`` ``(N,2,2)``."""
+        k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = self.dist[:12]
+        x, y = xy[:, 0], xy[:, 1]
+        r2 = x * x + y * y
+        r4 = r2 * r2
+        num = 1 + k1 * r2 + k2 * r4 + k3 * r4 * r2
+        den = 1 + k4 * r2 + k5 * r4 + k6 * r4 * r2
+        radial = num / den
+        d_radial = ((k1 + 2 * k2 * r2 + 3 * k3 * r4) - radial * (k4 + 2 * k5 * r2 + 3 * k6 * r4)) / den  # d/d(r2)
+        xd = np.empty_like(xy)
+        xd[:, 0] = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + s1 * r2 + s2 * r4
+        xd[:, 1] = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + s3 * r2 + s4 * r4
+        jx = s1 + 2 * s2 * r2
+        jy = s3 + 2 * s4 * r2
+        cross = 2 * x * y * d_radial + 2 * p1 * x + 2 * p2 * y
+        jac = np.empty((len(xy), 2, 2))
+        jac[:, 0, 0] = radial + 2 * x * x * d_radial + 2 * p1 * y + 6 * p2 * x + 2 * x * jx
+        jac[:, 0, 1] = cross + 2 * y * jx
+        jac[:, 1, 0] = cross + 2 * x * jy
+        jac[:, 1, 1] = radial + 2 * y * y * d_radial + 6 * p1 * y + 2 * p2 * x + 2 * y * jy
+        return xd, jac
+
+    def project_with_jacobian(self, points_cam_m: F64) -> tuple[F64, F64]:
+        """Pixels ``(N,2)`` of camera-frame points ``(N,3)`` and ``d(pixel)/d(point)`` ``(N,2,3)`` px per metre.
+
+        Analytic, by the chain rule through the model of :meth:`project`: normalisation
+        ``d(x, y)/dP = [[1, 0, -x], [0, 1, -y]] / z``; lens distortion (:meth:`distort_normalized`, skipped
+        when all its coefficients are 0); the tilt ``h = T (x_d, y_d, 1)``, ``x_t = h_0 / h_2`` with
+        ``d(x_t)/d(x_d, y_d) = (T_0 - x_t T_2)_{xy} / h_2`` (rows ``T_i`` of ``T``, the same for ``y_t``);
+        ``u = f_x x_t + c_x``. Agrees with ``cv2.projectPoints``' Jacobian and with the central differences of
+        :meth:`projection_jacobian`; the pixels agree with :meth:`project` to ~1e-11 px (rounding order).
+        The model is treated as immutable (``dist`` is read at construction).
+        """
+        p = np.asarray(points_cam_m, dtype=np.float64).reshape(-1, 3)
+        z = p[:, 2:3]
+        xn = p[:, :2] / z
+        xy, jd = self._distort_with_jacobian(xn) if self._lens else (xn, None)
+        t_xy, t_c, t_top, t_bottom, f, c = self._fast
+        h = xy @ t_xy + t_c  # T (x_d, y_d, 1)
+        inv = 1.0 / h[:, 2:3]
+        xyt = h[:, :2] * inv
+        px = xyt * f + c
+        jt = (t_top - xyt[:, :, None] * t_bottom) * (f * inv)[:, :, None]  # d(u, v)/d(x_d, y_d)
+        if jd is not None:
+            jt = jt @ jd  # d(u, v)/d(x, y)
+        jac = np.empty((len(p), 2, 3))
+        jac[:, :, :2] = jt / z[:, :, None]
+        jac[:, :, 2] = -(jt[:, :, 0] * xn[:, 0:1] + jt[:, :, 1] * xn[:, 1:2]) / z
+        return px, jac

@@ -69,20 +69,49 @@ class _UnitState:
     t: F64 = field(default_factory=lambda: np.zeros(3))
     tilt_deg: float = float("nan")
     tilt_mismatch: bool = False
-    haze: deque[F64] = field(default_factory=deque)
+    haze_buf: F64 = field(default_factory=lambda: np.zeros((0, 0)))  # ring buffer (haze_window, 4 n_ref)
+    haze_count: int = 0  # rows filled (<= haze_window)
+    haze_next: int = 0  # next row to overwrite
     haze_on: bool = False
+    paper_ops: dict[tuple[int, ...], paper.PaperOperator | str] = field(default_factory=dict)  # refs -> op or error
     disagreeing: set[str] = field(default_factory=set)
     missing_reported: bool = False
-    dz_hist: dict[str, deque[tuple[float, float, float]]] = field(default_factory=dict)  # id -> (t_s, dz_m, var)
+    dz_hist: dict[str, _DzHistory] = field(default_factory=dict)  # id -> (t_s, dz_m, var) rows in the window
 
 
-def smooth_dz(hist: deque[tuple[float, float, float]], t_s: float) -> tuple[float, float]:
+class _DzHistory:
+    """The ``(t_s, dz_m, var_m2)`` rows of one target inside the out-of-plane window (a growable numpy FIFO)."""
+
+    def __init__(self, capacity: int = 64) -> None:
+        self.buf = np.empty((capacity, 3))
+        self.start = 0
+        self.end = 0
+
+    def append(self, t_s: float, dz_m: float, var_m2: float, t_min_s: float) -> None:
+        """Append one row, then drop the oldest rows while they are older than ``t_min_s``."""
+        if self.end == len(self.buf):
+            live = self.buf[self.start : self.end]
+            if self.start < len(self.buf) // 2:
+                self.buf = np.empty((2 * len(self.buf), 3))
+            self.buf[: len(live)] = live.copy()
+            self.start, self.end = 0, len(live)
+        self.buf[self.end] = (t_s, dz_m, var_m2)
+        self.end += 1
+        while self.start < self.end and self.buf[self.start, 0] < t_min_s:
+            self.start += 1
+
+    def rows(self) -> F64:
+        return self.buf[self.start : self.end]
+
+
+def smooth_dz(hist: deque[tuple[float, float, float]] | F64, t_s: float) -> tuple[float, float]:
     """Causal local-linear fit of the out-of-plane series, evaluated at ``t_s`` (no lag for a linear trend).
 
     Out-of-plane motion (along the bridge: thermal, longitudinal) is slow, while the per-frame estimate from the
-    corner separation is noisy (METHOD.md §4); the fit averages it over the window. Returns (dz_m, variance m^2).
+    corner separation is noisy (METHOD.md §4); the fit averages it over the window. ``hist`` holds
+    ``(t_s, dz_m, var_m2)`` rows (a sequence of tuples or an ``(m, 3)`` array). Returns (dz_m, variance m^2).
     """
-    arr = np.array(hist, dtype=np.float64)
+    arr = hist if isinstance(hist, np.ndarray) else np.array(hist, dtype=np.float64)
     ts, zs, vs = arr[:, 0], arr[:, 1], arr[:, 2]
     good = np.isfinite(zs) & np.isfinite(vs) & (vs > 0)
     ts, zs, vs = ts[good], zs[good], vs[good]
@@ -164,11 +193,12 @@ class Compensator:
     def process(self, obs: FrameObservations) -> FrameResult:
         """Compensate one frame (see the module docstring)."""
         events: list[Event] = []
-        self._target_events(obs, events)
+        states = {t.id: self._status(obs, t.id) for t in self.site.targets}
+        self._target_events(obs, states, events)
         disp: list[Displacement] = []
         motion: list[CameraMotion] = []
         for st in self._units:
-            self._process_unit(st, obs, disp, motion, events)
+            self._process_unit(st, obs, states, disp, motion, events)
         for kind, subject, msg in events:
             log.info("%s %s: %s", kind, subject, msg)
         return FrameResult(seq=obs.seq, t_capture_ns=obs.t_capture_ns, displacements=disp, motion=motion, events=events)
@@ -179,9 +209,9 @@ class Compensator:
             return "lost"
         return "doubtful" if o.status is TargetStatus.DOUBTFUL else "ok"
 
-    def _target_events(self, obs: FrameObservations, events: list[Event]) -> None:
+    def _target_events(self, obs: FrameObservations, states: dict[str, str], events: list[Event]) -> None:
         for t in self.site.targets:
-            new = self._status(obs, t.id)
+            new = states[t.id]
             old = self._target_state.get(t.id)
             if old is None:
                 self._target_state[t.id] = new if new != "lost" else "never"
@@ -229,8 +259,10 @@ class Compensator:
             )
         st.ref_cov_m2 = fullpose.reference_covariance(cam, st.points_m, st.sigma_ref, refs, self.out_of_plane)
         st.R, st.t = np.eye(3), np.zeros(3)
-        st.haze.clear()
+        st.haze_buf = np.full((max(self.haze_window, 1), 4 * st.n_ref), np.nan)
+        st.haze_count = st.haze_next = 0
         st.haze_on = False
+        st.paper_ops = {}
         events.append(("reference_set", st.unit.id, f"unit {st.unit.id}: reference frame seq {obs.seq}"))
         # tilt self-check on all usable targets of this frame
         usable = [o for o in obs.targets.values() if o.usable and o.status is TargetStatus.OK]
@@ -260,12 +292,13 @@ class Compensator:
         self,
         st: _UnitState,
         obs: FrameObservations,
+        states: dict[str, str],
         disp: list[Displacement],
         motion: list[CameraMotion],
         events: list[Event],
     ) -> None:
         n = len(st.ids)
-        state = [self._status(obs, i) for i in st.ids]
+        state = [states[i] for i in st.ids]
         if st.ref_seq is None:
             if all(s != "lost" for s in state):
                 self._set_reference(st, obs, events)
@@ -318,31 +351,38 @@ class Compensator:
         self._haze(st, c, valid, results[self.primary][0], events)
         if st.haze_on:
             base |= int(DispFlag.HAZE)
+        raw_l = raw.tolist()
+        roles = [self._role[tid] for tid in st.ids]
+        nan = float("nan")
         for m in self.methods:
             d_mm, s_mm, dz_mm, sxy, uflags, tflags = results[m]
+            ok = valid & np.all(np.isfinite(d_mm), axis=1)
+            flags = base | uflags | tflags
+            if m != CompensationMethod.none.value:
+                with np.errstate(invalid="ignore"):
+                    large = ok & (np.fmax(s_mm[:, 0], s_mm[:, 1]) > self.large_sigma_mm)
+                flags = np.where(large, flags | int(DispFlag.LARGE_UNCERTAINTY), flags)
+            d_l, s_l, dz_l, sxy_l = d_mm.tolist(), s_mm.tolist(), dz_mm.tolist(), sxy.tolist()
             for k, tid in enumerate(st.ids):
-                flags = int(base[k]) | uflags | int(tflags[k])
-                ok = valid[k] and np.all(np.isfinite(d_mm[k]))
-                if ok and m != CompensationMethod.none.value and np.nanmax(s_mm[k]) > self.large_sigma_mm:
-                    flags |= int(DispFlag.LARGE_UNCERTAINTY)
+                good = bool(ok[k])
                 disp.append(
                     Displacement(
                         seq=obs.seq,
                         t_capture_ns=obs.t_capture_ns,
                         target_id=tid,
                         unit_id=st.unit.id,
-                        role=self._role[tid],
+                        role=roles[k],
                         method=m,
-                        raw_dx_mm=float(raw[k, 0]),
-                        raw_dy_mm=float(raw[k, 1]),
-                        dx_mm=float(d_mm[k, 0]) if ok else float("nan"),
-                        dy_mm=float(d_mm[k, 1]) if ok else float("nan"),
-                        dz_mm=float(dz_mm[k]) if ok else float("nan"),
-                        sigma_dx_mm=float(s_mm[k, 0]) if ok else float("nan"),
-                        sigma_dy_mm=float(s_mm[k, 1]) if ok else float("nan"),
-                        scale_x_mm_per_px=float(sxy[k, 0]),
-                        scale_y_mm_per_px=float(sxy[k, 1]),
-                        flags=flags,
+                        raw_dx_mm=raw_l[k][0],
+                        raw_dy_mm=raw_l[k][1],
+                        dx_mm=d_l[k][0] if good else nan,
+                        dy_mm=d_l[k][1] if good else nan,
+                        dz_mm=dz_l[k] if good else nan,
+                        sigma_dx_mm=s_l[k][0] if good else nan,
+                        sigma_dy_mm=s_l[k][1] if good else nan,
+                        scale_x_mm_per_px=sxy_l[k][0],
+                        scale_y_mm_per_px=sxy_l[k][1],
+                        flags=int(flags[k]),
                     )
                 )
 
@@ -367,19 +407,24 @@ class Compensator:
         if len(refs_ok) < 2:
             out = (nan2, nan2, np.full(n, np.nan), sxy, int(DispFlag.REFERENCE_MISSING), tflags)
         else:
-            try:
-                sol = paper.paper_compensate(
-                    raw[None], st.s_mm_per_px, st.gain, refs_ok, self.degenerate_ratio, st.unit.id
-                )
-            except paper.DegenerateUnitError as exc:
+            key = tuple(refs_ok)
+            op = st.paper_ops.get(key)
+            if op is None:  # the operator depends only on the reference frame and the usable references
+                try:
+                    op = paper.paper_operator(st.s_mm_per_px, st.gain, refs_ok, self.degenerate_ratio, st.unit.id)
+                except paper.DegenerateUnitError as exc:
+                    op = str(exc)
+                st.paper_ops[key] = op
+            if isinstance(op, str):
                 if not st.degenerate_reported:
-                    events.append(("degenerate_unit", st.unit.id, f"paper method: {exc}"))
+                    events.append(("degenerate_unit", st.unit.id, f"paper method: {op}"))
                     st.degenerate_reported = True
                 out = (nan2, nan2, np.full(n, np.nan), sxy, int(DispFlag.DEGENERATE_UNIT), tflags)
             else:
-                sm = paper.paper_sigma_mm(np.where(np.isfinite(sigma_raw), sigma_raw, 0.0), sol.weights, refs_ok)
-                k_px, delta = sol.k_px[0], sol.delta_mm[0]
-                out = (sol.m_mm[0], sm, np.full(n, np.nan), sxy, 0, tflags)
+                m_mm, k_all, delta_all = paper.apply_paper(op, raw)
+                sm = paper.paper_sigma_from_operator(op, np.where(np.isfinite(sigma_raw), sigma_raw, 0.0))
+                k_px, delta = k_all[0], delta_all[0]
+                out = (m_mm[0], sm, np.full(n, np.nan), sxy, 0, tflags)
         motion.append(
             CameraMotion(
                 seq=obs.seq,
@@ -501,13 +546,14 @@ class Compensator:
         t_s = obs.t_capture_ns * 1e-9
         dz_s = np.full(len(idx), np.nan)
         var_s = np.full(len(idx), np.nan)
+        dz_l, var_l = d[:, 2].tolist(), cov[:, 2, 2].tolist()
         for j, k in enumerate(idx):
             tid = st.ids[k]
-            h = st.dz_hist.setdefault(tid, deque())
-            h.append((t_s, float(d[j, 2]), float(cov[j, 2, 2])))
-            while h and h[0][0] < t_s - self.out_of_plane_window_s:
-                h.popleft()
-            dz_s[j], var_s[j] = smooth_dz(h, t_s)
+            h = st.dz_hist.get(tid)
+            if h is None:
+                h = st.dz_hist[tid] = _DzHistory()
+            h.append(t_s, dz_l[j], var_l[j], t_s - self.out_of_plane_window_s)
+            dz_s[j], var_s[j] = smooth_dz(h.rows(), t_s)
         ok = np.isfinite(dz_s)
         if not np.any(ok):
             return d, cov
@@ -519,22 +565,22 @@ class Compensator:
         )
 
     def _haze(self, st: _UnitState, c: F64, valid: NDArray[np.bool_], primary_mm: F64, events: list[Event]) -> None:
-        comps = []
-        for k in range(st.n_ref):
-            if not valid[k]:
-                comps.append(np.full(4, np.nan))
-                continue
-            jit = st.s_mm_per_px[k] * ((c[k, 1] - c[k, 0]) - st.sep_ref[k]) / np.sqrt(2.0)
-            comps.append(np.concatenate([jit, primary_mm[k]]))
-        st.haze.append(np.concatenate(comps))
-        while len(st.haze) > self.haze_window:
-            st.haze.popleft()
-        if len(st.haze) < max(3, self.haze_window // 2):
+        nr = st.n_ref
+        jit = st.s_mm_per_px[:nr, None] * ((c[:nr, 1] - c[:nr, 0]) - st.sep_ref[:nr]) / np.sqrt(2.0)
+        row = np.concatenate([jit, primary_mm[:nr]], axis=1)  # (n_ref, 4)
+        row[~valid[:nr]] = np.nan
+        st.haze_buf[st.haze_next] = row.reshape(-1)
+        st.haze_next = (st.haze_next + 1) % len(st.haze_buf)
+        st.haze_count = min(st.haze_count + 1, len(st.haze_buf))
+        if st.haze_count < max(3, self.haze_window // 2):
             return
-        arr = np.array(st.haze)
+        arr = st.haze_buf[: st.haze_count]
         fin = np.isfinite(arr)
-        cols = np.flatnonzero(fin.sum(axis=0) >= 3)
-        stds = [float(np.std(arr[fin[:, j], j])) for j in cols]
+        if fin.all():
+            stds = arr.std(axis=0).tolist()
+        else:
+            cols = np.flatnonzero(fin.sum(axis=0) >= 3)
+            stds = [float(np.std(arr[fin[:, j], j])) for j in cols]
         metric = max(stds) if stds else float("nan")
         on = bool(np.isfinite(metric) and metric > self.haze_threshold_mm)
         if on and not st.haze_on:

@@ -6,7 +6,8 @@
    of the reference image.
 2. **Pose per frame.** The camera's pose change ``X_cam = R X_world + t`` is estimated by Gauss-Newton on the
    reprojection error of all corners of all usable reference targets (any number >= 2) through
-   :meth:`CameraModel.project`, each residual weighted by its corner standard uncertainty.
+   :meth:`CameraModel.project_with_jacobian` (analytic Jacobian), each residual weighted by its corner
+   standard uncertainty, warm-started from the previous frame's pose.
 3. **Robustness.** With >= 3 references, when the weighted residual fails a chi-square test, each reference is
    left out in turn; if the best subset passes, the left-out reference is rejected
    (``DispFlag.REFERENCE_DISAGREES``).
@@ -36,7 +37,9 @@ depth make ``t_x``/``rot_y`` and ``t_y``/``rot_x`` inseparable: check with :func
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -53,6 +56,8 @@ DEFAULT_SIGMA_PX = 0.05
 """Corner standard uncertainty used when an observation carries none (NaN)."""
 SIGMA_FLOOR_PX = 1e-3
 """Smallest corner standard uncertainty used as weight (exact synthetic corners report 0)."""
+_STEP_FLOOR = 64.0 * float(np.finfo(np.float64).eps)
+"""Floating-point floor of a whitened Gauss-Newton update, per unit of the largest whitened column norm."""
 
 
 def clean_sigma_px(sigma_xy_px: F64, default_px: float = DEFAULT_SIGMA_PX, floor_px: float = SIGMA_FLOOR_PX) -> F64:
@@ -73,12 +78,56 @@ def depth_spread_ratio(points_m: F64) -> float:
     return float((z.max() - z.min()) / z.mean())
 
 
-def _skew(v: F64) -> F64:
-    """Batched cross-product matrices ``(m, 3) -> (m, 3, 3)``."""
-    out = np.zeros((v.shape[0], 3, 3))
-    out[:, 0, 1], out[:, 0, 2] = -v[:, 2], v[:, 1]
-    out[:, 1, 0], out[:, 1, 2] = v[:, 2], -v[:, 0]
-    out[:, 2, 0], out[:, 2, 1] = -v[:, 1], v[:, 0]
+def rotation_from_rotvec(rotvec_rad: F64) -> F64:
+    """Rodrigues' formula ``Exp([w]x)`` (3x3) for one rotation vector (rad); series for tiny angles."""
+    wx, wy, wz = (float(v) for v in rotvec_rad)
+    th2 = wx * wx + wy * wy + wz * wz
+    if th2 < 1e-8:  # |theta| < 1e-4: the truncated series are exact in double precision
+        a = 1.0 - th2 / 6.0 * (1.0 - th2 / 20.0)
+        b = 0.5 - th2 / 24.0 * (1.0 - th2 / 30.0)
+    else:
+        th = math.sqrt(th2)
+        a = math.sin(th) / th
+        b = (1.0 - math.cos(th)) / th2
+    return np.array(
+        [
+            [1.0 - b * (wy * wy + wz * wz), b * wx * wy - a * wz, b * wx * wz + a * wy],
+            [b * wx * wy + a * wz, 1.0 - b * (wx * wx + wz * wz), b * wy * wz - a * wx],
+            [b * wx * wz - a * wy, b * wy * wz + a * wx, 1.0 - b * (wx * wx + wy * wy)],
+        ]
+    )
+
+
+def rotvec_from_rotation(R: F64) -> F64:
+    """Rotation vector (rad) of a rotation matrix, the inverse of :func:`rotation_from_rotvec`.
+
+    ``theta = atan2(|v|, (tr R - 1) / 2)`` with ``v`` the axial vector of ``(R - R^T) / 2``; near ``pi``
+    (where that is ill-conditioned) it defers to ``scipy.spatial.transform.Rotation``.
+    """
+    vx = 0.5 * (R[2, 1] - R[1, 2])
+    vy = 0.5 * (R[0, 2] - R[2, 0])
+    vz = 0.5 * (R[1, 0] - R[0, 1])
+    c = 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)
+    s = math.sqrt(vx * vx + vy * vy + vz * vz)
+    if c < -0.9:
+        return np.asarray(Rotation.from_matrix(R).as_rotvec(), dtype=np.float64)
+    th = math.atan2(s, c)
+    k = 1.0 + th * th / 6.0 * (1.0 + 7.0 * th * th / 60.0) if th < 1e-4 else th / s
+    return np.array([k * vx, k * vy, k * vz])
+
+
+def _pose_jacobian_from(jp: F64, rx: F64) -> F64:
+    """Pose Jacobian ``(m, 2, 6)`` from the projection Jacobian ``jp`` ``(m, 2, 3)`` at ``R X + t`` and ``R X``.
+
+    ``d(Exp(w) R X)/dw = -[R X]x``, so the rotation columns of a pixel row ``j`` are ``(R X) x j``.
+    """
+    out = np.empty((jp.shape[0], 2, 6))
+    a0, a1, a2 = rx[:, 0:1], rx[:, 1:2], rx[:, 2:3]
+    j0, j1, j2 = jp[:, :, 0], jp[:, :, 1], jp[:, :, 2]
+    out[:, :, 0] = a1 * j2 - a2 * j1
+    out[:, :, 1] = a2 * j0 - a0 * j2
+    out[:, :, 2] = a0 * j1 - a1 * j0
+    out[:, :, 3:] = jp
     return out
 
 
@@ -86,12 +135,17 @@ def pose_jacobian(camera: CameraModel, R: F64, t: F64, points_world_m: F64) -> t
     """Projected pixels ``(m, 2)`` and their Jacobian ``(m, 2, 6)`` w.r.t. the pose update ``(d_omega, d_t)``.
 
     The update is ``R <- Exp(d_omega) R``, ``t <- t + d_t`` (rotation about the current camera centre).
+    The projection Jacobian is :meth:`CameraModel.project_with_jacobian` (analytic without lens distortion).
     """
-    xc = points_world_m @ R.T + t
-    jp = camera.projection_jacobian(xc)  # (m, 2, 3)
-    rot = -_skew(xc - t)  # d(Exp(w) R X)/dw = -[R X]x
-    jac = np.concatenate([np.einsum("mij,mjk->mik", jp, rot), jp], axis=2)
-    return camera.project(xc), jac
+    rx = points_world_m @ R.T
+    proj, jp = camera.project_with_jacobian(rx + t)
+    return proj, _pose_jacobian_from(jp, rx)
+
+
+@lru_cache(maxsize=256)
+def _chi2_limit(outlier_p: float, dof: int) -> float:
+    """Upper ``outlier_p`` quantile of the chi-square distribution with ``dof`` degrees of freedom (cached)."""
+    return float(_chi2.isf(outlier_p, dof))
 
 
 @dataclass
@@ -109,6 +163,7 @@ class PoseEstimate:
     rejected: list[int] = field(default_factory=list)  # references rejected as outliers
     inconsistent: bool = False  # residual test failed and no single reference could be blamed
     converged: bool = True
+    n_iter: int = 0  # Gauss-Newton updates applied
 
     @property
     def camera_centre_m(self) -> F64:
@@ -118,7 +173,7 @@ class PoseEstimate:
     @property
     def camera_rotation_deg(self) -> F64:
         """Rotation vector (deg) of the camera's orientation change ``R^T`` about the reference camera axes."""
-        return np.asarray(np.rad2deg(Rotation.from_matrix(self.R_cam_from_world.T).as_rotvec()), dtype=np.float64)
+        return np.asarray(np.rad2deg(rotvec_from_rotation(self.R_cam_from_world.T)), dtype=np.float64)
 
 
 def estimate_pose(
@@ -131,7 +186,7 @@ def estimate_pose(
     prior_sigma_rad: float = 0.1,
     prior_sigma_m: float = 1.0,
     max_iter: int = 20,
-    tol: float = 1e-9,
+    tol: float = 1e-6,
 ) -> PoseEstimate:
     """Weighted Gauss-Newton pose from 3-D/2-D correspondences with the tilted model.
 
@@ -142,12 +197,16 @@ def estimate_pose(
     obs_xy_px : (m, 2) float
     sigma_xy_px : (m, 2) float
         Per-coordinate standard uncertainty (already cleaned, > 0).
-    R0, t0 : initial pose (identity, zero by default).
+    R0, t0 : initial pose (identity, zero by default); the previous frame's pose is a good warm start.
     prior_sigma_rad, prior_sigma_m : float
         Zero-motion prior per rotation / translation component (tiny weight; see module docstring).
     max_iter : int
     tol : float
-        Stop when the update, in whitened-residual units, is below this.
+        Converged when every component of the update, scaled by the norm of its column of the whitened
+        Jacobian (i.e. in whitened-residual units), is below ``max(tol, 64 eps max|column|)``. The second
+        term is the floating-point floor of the update: a rotation known to 1e-16 rad moves whitened
+        residuals by ``1e-16 |column|``, about 1e-8 at 50 m with 0.004 px corners, so a tighter tolerance
+        is passed only by chance (the former default 1e-9 flagged most far-range frames as not converged).
 
     Returns
     -------
@@ -159,26 +218,34 @@ def estimate_pose(
     R = np.eye(3) if R0 is None else np.array(R0, dtype=np.float64)
     t = np.zeros(3) if t0 is None else np.array(t0, dtype=np.float64)
     prior_w = np.array([1.0 / prior_sigma_rad] * 3 + [1.0 / prior_sigma_m] * 3)
+    prior_w2 = prior_w**2
+    eye6 = np.eye(6)
     converged = False
+    n_iter = 0
+    proj, jac = pose_jacobian(camera, R, t, pts)
     for _ in range(max_iter):
-        proj, jac = pose_jacobian(camera, R, t, pts)
         r = ((obs - proj) * wsq).reshape(-1)
         A = (jac * wsq[:, :, None]).reshape(-1, 6)
-        x_now = np.concatenate([Rotation.from_matrix(R).as_rotvec(), t])
-        A_all = np.vstack([A, np.diag(prior_w)])
-        r_all = np.concatenate([r, -prior_w * x_now])
-        col = np.linalg.norm(A_all, axis=0)
-        step = np.linalg.lstsq(A_all / col, r_all, rcond=None)[0] / col
-        R = Rotation.from_rotvec(step[:3]).as_matrix() @ R
+        x_now = np.concatenate([rotvec_from_rotation(R), t])
+        # least squares on [A; diag(prior_w)] x = [r; -prior_w x_now], columns scaled to unit norm
+        AtA = A.T @ A
+        col = np.sqrt(np.diagonal(AtA) + prior_w2)
+        N = (AtA + eye6 * prior_w2) / (col[:, None] * col[None, :])
+        g = (A.T @ r - prior_w2 * x_now) / col
+        step_w = np.linalg.solve(N, g)
+        step = step_w / col
+        R = rotation_from_rotvec(step[:3]) @ R
         t = t + step[3:]
-        if np.max(np.abs(step * col)) < tol:
+        n_iter += 1
+        proj, jac = pose_jacobian(camera, R, t, pts)
+        if np.max(np.abs(step_w)) < max(tol, _STEP_FLOOR * float(col.max())):
             converged = True
             break
-    proj, jac = pose_jacobian(camera, R, t, pts)
     res = (obs - proj) * wsq
     A = (jac * wsq[:, :, None]).reshape(-1, 6)
-    info = A.T @ A + np.diag(prior_w**2)
-    col = np.sqrt(np.diag(A.T @ A)) + 1e-300
+    AtA = A.T @ A
+    info = AtA + np.diag(prior_w2)
+    col = np.sqrt(np.diagonal(AtA)) + 1e-300
     sv = np.linalg.svd(A / col, compute_uv=False)
     cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
     chi2 = float(np.sum(res**2))
@@ -191,6 +258,7 @@ def estimate_pose(
         dof=int(obs.size - 6),
         condition=cond,
         converged=converged,
+        n_iter=n_iter,
     )
 
 
@@ -236,7 +304,7 @@ def estimate_pose_robust(
         return est
 
     full = fit(list(range(r)))
-    if r < 3 or full.dof <= 0 or full.chi2 <= _chi2.isf(outlier_p, full.dof):
+    if r < 3 or full.dof <= 0 or full.chi2 <= _chi2_limit(outlier_p, full.dof):
         return full
     best: PoseEstimate | None = None
     best_out = -1
@@ -245,7 +313,7 @@ def estimate_pose_robust(
         if best is None or sub.chi2 < best.chi2:
             best, best_out = sub, k
     assert best is not None
-    if best.dof > 0 and best.chi2 <= _chi2.isf(outlier_p, best.dof):
+    if best.dof > 0 and best.chi2 <= _chi2_limit(outlier_p, best.dof):
         best.rejected = [best_out]
         return best
     full.inconsistent = True
@@ -301,38 +369,46 @@ def solve_target_displacement(
     d = np.zeros((n, 3))
     if fixed:
         d[:, 2] = np.asarray(dz_fixed_m, dtype=np.float64)
-    flat = P.reshape(-1, 3)
+    Rt = R.T
+
+    def linearise(d: F64) -> tuple[F64, F64, F64]:
+        rx = (P + d[:, None, :]).reshape(-1, 3) @ Rt
+        proj, jp = camera.project_with_jacobian(rx + t)
+        return proj.reshape(n, 4), jp, rx
+
+    proj, jp, rx = linearise(d)
     for _ in range(n_iter):
-        xc = (flat + np.repeat(d, 2, axis=0)) @ R.T + t
-        proj = camera.project(xc).reshape(n, 4)
-        jd = (camera.projection_jacobian(xc) @ R).reshape(n, 2, 2, 3).reshape(n, 4, 3)[:, :, :k]
-        Aw = jd * w[:, :, None]
+        jd = (jp @ R).reshape(n, 4, 3)
+        Aw = jd[:, :, :k] * w[:, :, None]
+        AwT = Aw.transpose(0, 2, 1)
         rw = (obs - proj) * w
-        N = np.einsum("nik,nil->nkl", Aw, Aw)
-        g = np.einsum("nik,ni->nk", Aw, rw)
-        step = np.linalg.solve(N, g[:, :, None])[:, :, 0]
+        step = np.linalg.solve(AwT @ Aw, AwT @ rw[:, :, None])[:, :, 0]
         d[:, :k] += step
-        if np.max(np.abs(step)) < 1e-13:
+        small = bool(np.max(np.abs(step)) < 1e-13)
+        if small:
+            # the Jacobian moves by ~1e-13 m / depth: keep the one at the previous iterate
             break
-    xc = (flat + np.repeat(d, 2, axis=0)) @ R.T + t
-    jd = (camera.projection_jacobian(xc) @ R).reshape(n, 4, 3)[:, :, :k]
-    Aw = jd * w[:, :, None]
-    Ninv = np.linalg.inv(np.einsum("nik,nil->nkl", Aw, Aw))
+        proj, jp, rx = linearise(d)
+    else:
+        small = False
+    if not small:
+        jd = (jp @ R).reshape(n, 4, 3)
+    Aw = jd[:, :, :k] * w[:, :, None]
+    AwT = Aw.transpose(0, 2, 1)
+    Ninv = np.linalg.inv(AwT @ Aw)
     cov_k = Ninv.copy()
     if pose_cov is not None:
-        _, jpose = pose_jacobian(camera, R, t, flat + np.repeat(d, 2, axis=0))
-        jpose = jpose.reshape(n, 4, 6)
+        jpose = _pose_jacobian_from(jp, rx).reshape(n, 4, 6)
         # A = Ninv J_d^T W ; sensitivity of d to the pose = -A J_pose
-        A = np.einsum("nkl,nil->nki", Ninv, Aw * w[:, :, None])
-        S = np.einsum("nki,nij->nkj", A, jpose)
-        cov_k = cov_k + np.einsum("nkj,jl,nml->nkm", S, pose_cov, S)
+        S = Ninv @ (AwT * w[:, None, :]) @ jpose
+        cov_k = cov_k + S @ np.asarray(pose_cov, dtype=np.float64) @ S.transpose(0, 2, 1)
     cov = np.full((n, 3, 3), np.nan)
     cov[:, :k, :k] = cov_k
     if fixed:
         if dz_var_m2 is not None:
-            jz = (camera.projection_jacobian(xc) @ R).reshape(n, 4, 3)[:, :, 2] * w
-            sens = -np.einsum("nkl,nil,ni->nk", Ninv, Aw, jz)  # d(d_xy)/d(d_z)
-            cov[:, :2, :2] += np.einsum("nk,nl,n->nkl", sens, sens, np.asarray(dz_var_m2, dtype=np.float64))
+            jz = jd[:, :, 2] * w
+            sens = -(Ninv @ (AwT @ jz[:, :, None]))[:, :, 0]  # d(d_xy)/d(d_z)
+            cov[:, :2, :2] += sens[:, :, None] * sens[:, None, :] * np.asarray(dz_var_m2, dtype=np.float64)[:, None, None]
             cov[:, 2, 2] = dz_var_m2
         return d, cov
     if not out_of_plane:

@@ -148,6 +148,87 @@ class PaperSolution:
     weights: F64  # (n, n_ref, 2): m_T = M_T - sum_r weights[T, r] M_r (for uncertainty propagation)
 
 
+@dataclass(frozen=True)
+class PaperOperator:
+    """The frame-independent part of :func:`paper_compensate` for one unit and one set of usable references.
+
+    Built once (it depends only on the reference image and on which references are usable) and applied to
+    every frame by :func:`apply_paper`; ``sigma_coef2`` holds the squared coefficients of
+    :func:`paper_sigma_mm`.
+    """
+
+    refs: NDArray[np.int_]  # (n_ref,) indices of the references among the n targets
+    q: F64  # (n, 2) s_T g_T
+    pinv: F64  # (2, 2, n_ref) per axis the pseudo-inverse of [1, q_r] (used with > 2 references)
+    weights: F64  # (n, n_ref, 2) m_T = M_T - sum_r weights[T, r] M_r
+    sigma_coef2: F64  # (n, n, 2) squared coefficients of m_T in the M_j (independent M)
+
+
+def paper_operator(
+    scale_mm_per_px: F64,
+    gain: F64,
+    ref_index: list[int] | NDArray[np.int_],
+    degenerate_ratio_min: float = 0.02,
+    unit_id: str = "?",
+) -> PaperOperator:
+    """The linear operator of METHOD.md §3 for one unit (see :func:`paper_compensate` for the parameters).
+
+    Raises
+    ------
+    DegenerateUnitError
+        Fewer than two references, or references at nearly the same distance.
+    """
+    s = np.asarray(scale_mm_per_px, dtype=np.float64)
+    q = s[:, None] * np.asarray(gain, dtype=np.float64)  # (n, 2)  s_T g_T
+    refs = np.asarray(ref_index, dtype=int)
+    check_unit(q[refs], degenerate_ratio_min, unit_id)
+    n = q.shape[0]
+    weights = np.empty((n, len(refs), 2))
+    pinv = np.full((2, 2, len(refs)), np.nan)
+    for ax in range(2):
+        qr = q[refs, ax]
+        if len(refs) == 2:
+            a, b = 0, 1
+            dq = qr[b] - qr[a]
+            lam = (q[:, ax] - qr[a]) / dq
+            weights[:, a, ax] = 1.0 - lam
+            weights[:, b, ax] = lam
+        else:
+            X = np.column_stack([np.ones(len(refs)), qr])  # M_r = Delta + q_r K
+            pinv[ax] = np.linalg.pinv(X)  # (2, n_ref)
+            weights[:, :, ax] = np.column_stack([np.ones(n), q[:, ax]]) @ pinv[ax]
+    coef = np.zeros((n, n, 2))
+    coef[np.arange(n), np.arange(n), :] = 1.0
+    coef[:, refs, :] -= weights
+    return PaperOperator(refs=refs, q=q, pinv=pinv, weights=weights, sigma_coef2=coef**2)
+
+
+def apply_paper(op: PaperOperator, M_mm: F64) -> tuple[F64, F64, F64]:
+    """Apply a :class:`PaperOperator` to uncorrected displacements ``(F, n, 2)`` (or ``(n, 2)``).
+
+    Returns ``(m_mm (F, n, 2), k_px (F, 2), delta_mm (F, 2))`` as in :class:`PaperSolution`.
+    """
+    M = np.asarray(M_mm, dtype=np.float64)
+    if M.ndim == 2:
+        M = M[None]
+    q, refs = op.q, op.refs
+    n_frames = M.shape[0]
+    k = np.empty((n_frames, 2))
+    delta = np.empty((n_frames, 2))
+    for ax in range(2):
+        qr = q[refs, ax]
+        if len(refs) == 2:
+            a, b = 0, 1
+            dq = qr[b] - qr[a]
+            k[:, ax] = (M[:, refs[b], ax] - M[:, refs[a], ax]) / dq
+            delta[:, ax] = M[:, refs[a], ax] - qr[a] * k[:, ax]
+        else:
+            coef = M[:, refs, ax] @ op.pinv[ax].T  # (F, 2)
+            delta[:, ax], k[:, ax] = coef[:, 0], coef[:, 1]
+    m = M - delta[:, None, :] - q[None, :, :] * k[:, None, :]
+    return m, k, delta
+
+
 def paper_compensate(
     M_mm: F64,
     scale_mm_per_px: F64,
@@ -182,35 +263,15 @@ def paper_compensate(
     DegenerateUnitError
         Fewer than two references, or references at nearly the same distance.
     """
-    M = np.asarray(M_mm, dtype=np.float64)
-    if M.ndim == 2:
-        M = M[None]
-    s = np.asarray(scale_mm_per_px, dtype=np.float64)
-    q = s[:, None] * np.asarray(gain, dtype=np.float64)  # (n, 2)  s_T g_T
-    refs = np.asarray(ref_index, dtype=int)
-    check_unit(q[refs], degenerate_ratio_min, unit_id)
-    n_frames, n = M.shape[0], M.shape[1]
-    k = np.empty((n_frames, 2))
-    delta = np.empty((n_frames, 2))
-    weights = np.empty((n, len(refs), 2))
-    for ax in range(2):
-        qr = q[refs, ax]
-        if len(refs) == 2:
-            a, b = 0, 1
-            dq = qr[b] - qr[a]
-            k[:, ax] = (M[:, refs[b], ax] - M[:, refs[a], ax]) / dq
-            delta[:, ax] = M[:, refs[a], ax] - qr[a] * k[:, ax]
-            lam = (q[:, ax] - qr[a]) / dq
-            weights[:, a, ax] = 1.0 - lam
-            weights[:, b, ax] = lam
-        else:
-            X = np.column_stack([np.ones(len(refs)), qr])  # M_r = Delta + q_r K
-            pinv = np.linalg.pinv(X)  # (2, n_ref)
-            coef = M[:, refs, ax] @ pinv.T  # (F, 2)
-            delta[:, ax], k[:, ax] = coef[:, 0], coef[:, 1]
-            weights[:, :, ax] = np.column_stack([np.ones(n), q[:, ax]]) @ pinv
-    m = M - delta[:, None, :] - q[None, :, :] * k[:, None, :]
-    return PaperSolution(m_mm=m, k_px=k, delta_mm=delta, weights=weights)
+    op = paper_operator(scale_mm_per_px, gain, ref_index, degenerate_ratio_min, unit_id)
+    m, k, delta = apply_paper(op, M_mm)
+    return PaperSolution(m_mm=m, k_px=k, delta_mm=delta, weights=op.weights)
+
+
+def paper_sigma_from_operator(op: PaperOperator, sigma_M_mm: F64) -> F64:
+    """:func:`paper_sigma_mm` with the operator's cached coefficients: ``(n, 2)`` mm."""
+    sm = np.asarray(sigma_M_mm, dtype=np.float64)
+    return np.asarray(np.sqrt(np.einsum("tjk,jk->tk", op.sigma_coef2, sm**2)), dtype=np.float64)
 
 
 def paper_sigma_mm(sigma_M_mm: F64, weights: F64, ref_index: list[int] | NDArray[np.int_]) -> F64:
