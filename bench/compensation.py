@@ -52,13 +52,18 @@ DEFAULT_SCENARIOS = [
 METHODS = ["none", "paper", "full_pose"]
 
 
-def _with_methods(site: SiteConfig) -> SiteConfig:
+def _with_methods(
+    site: SiteConfig, out_of_plane: bool = True, out_of_plane_window_s: float | None = None
+) -> SiteConfig:
     comp = CompensationConfig(
         method=CompensationMethod.full_pose,
         also_compute=[CompensationMethod.paper, CompensationMethod.none],
         degenerate_ratio=site.compensation.degenerate_ratio,
         tilt_check_tolerance_deg=site.compensation.tilt_check_tolerance_deg,
-        out_of_plane=True,
+        out_of_plane=out_of_plane,
+        out_of_plane_window_s=(
+            site.compensation.out_of_plane_window_s if out_of_plane_window_s is None else out_of_plane_window_s
+        ),
     )
     return site.model_copy(update={"compensation": comp})
 
@@ -68,9 +73,16 @@ def run_series(
     corners: dict[str, np.ndarray],
     truth_mm: dict[str, np.ndarray],
     sigma_px: float = 0.01,
+    out_of_plane: bool = True,
+    out_of_plane_window_s: float | None = None,
+    t_ns: np.ndarray | None = None,
 ) -> dict[str, Any]:
-    """Feed exact corners ``(F, 2, 2)`` per target through a Compensator; error statistics per method."""
-    comp = Compensator(_with_methods(site))
+    """Feed exact corners ``(F, 2, 2)`` per target through a Compensator; error statistics per method.
+
+    ``out_of_plane`` / ``out_of_plane_window_s`` set the full-pose out-of-plane option (window None: the site's);
+    ``t_ns`` are the frames' capture times (default: the frame index, in ns).
+    """
+    comp = Compensator(_with_methods(site, out_of_plane, out_of_plane_window_s))
     n_frames = next(iter(corners.values())).shape[0]
     errs: dict[str, list[np.ndarray]] = {m: [] for m in METHODS}
     errz: list[float] = []
@@ -80,7 +92,8 @@ def run_series(
             tid: TargetObservation(tid, TargetStatus.OK, corners_xy_px=c[i], sigma_xy_px=np.full((2, 2), sigma_px))
             for tid, c in corners.items()
         }
-        res = comp.process(FrameObservations(seq=i, t_capture_ns=i, targets=targets))
+        t_i = i if t_ns is None else int(t_ns[i])
+        res = comp.process(FrameObservations(seq=i, t_capture_ns=t_i, targets=targets))
         for d in res.displacements:
             if d.role != "measuring":
                 continue
@@ -110,15 +123,33 @@ def run_series(
     return out
 
 
-def sim_scenario(name: str, frames: int) -> dict[str, Any]:
+def sim_scenario(
+    name: str,
+    frames: int,
+    spread: bool = False,
+    out_of_plane: bool = True,
+    out_of_plane_window_s: float | None = None,
+) -> dict[str, Any]:
+    """Model error of scenario ``name`` from exact corners (:func:`run_series`).
+
+    ``spread=False`` (the CLI): the scenario is built with ``n_frames=frames``. ``spread=True``: the scenario at
+    its own length, ``frames`` frames spread evenly over it (frame 0 first), so slow drift is included.
+    """
+    from bridgecam.evaluate import subsample
     from bridgecam.sim.scenarios import get_scenario, scene_site_config
 
-    scene = get_scenario(name, n_frames=frames)
+    scene = get_scenario(name) if spread else get_scenario(name, n_frames=frames)
     site = scene_site_config(scene)
-    idx = range(scene.n_frames)
+    idx = subsample(scene.n_frames, frames) if spread else list(range(scene.n_frames))
     corners = scene.corners_series_px(idx)
     truth = {t.id: np.array([scene.displacement_m(t.id, i) * 1e3 for i in idx]) for t in scene.targets}
-    return run_series(site, corners, truth)
+    t_ns = np.array([scene.t_ns(i) for i in idx], dtype=np.int64)
+    out = run_series(site, corners, truth, out_of_plane=out_of_plane, out_of_plane_window_s=out_of_plane_window_s,
+                     t_ns=t_ns if spread else None)
+    if spread:
+        out["frame_indices"] = [int(i) for i in idx]
+        out["scenario_n_frames"] = scene.n_frames
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -328,6 +328,49 @@ def _fmt(v, nd=4):
     return "   -   " if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.{nd}f}"
 
 
+def format_part_a(a: dict) -> str:
+    """Table (a) of :func:`part_a`'s result: every method at the reference condition, CRB beside."""
+    n_a, f_a = a["n_seq"], a["n_frames"]
+    lines = [
+        f"\n(a) reference condition: noise 2 DN, blur 1 px, contrast 190 DN, squares 80 px, rotations +-3 deg; "
+        f"{n_a} sequences x {f_a} frames x 2 corners = {2 * n_a * f_a} corners, {2 * n_a * (f_a - 1)} displacements "
+        f"(shifts up to +-2 px). bridgecam window R = {a['R']} px (auto: min(0.4*square, square/2 - 3 blur, 24)).",
+        f"    CRB per axis for R={a['R']}: numeric {a['crb_axis_px']:.5f} px (renderer finite differences, "
+        f"{min(6, n_a) * 2} corners), closed form {a['crb_closed_form_axis_px']:.5f} px",
+        f"{'method':24s} {'window':34s} {'rms/axis':>9s} {'radial':>9s} {'disp/axis':>9s} {'CRB/axis':>9s} "
+        f"{'ratio':>6s} {'dratio':>6s} fail",
+    ]
+    for k, v in a["rows"].items():
+        lines.append(
+            f"{k:24s} {v['window']:34s} {_fmt(v.get('rms_axis_px'))} {_fmt(v.get('rms_radial_px'))} "
+            f"{_fmt(v['disp_rms_axis_px'])} {_fmt(v['crb_axis_px'], 5)} {_fmt(v['ratio_to_crb'], 2):>6s} "
+            f"{_fmt(v['disp_ratio_to_crb'], 2):>6s} {v.get('failures', 0)}"
+        )
+    lines.append(
+        "    ratio = rms/axis / CRB of that method's window; dratio = disp/axis / (sqrt2 * CRB); "
+        "pyidi gives displacements only"
+    )
+    return "\n".join(lines)
+
+
+def format_part_b(b: dict) -> str:
+    """Table (b) of :func:`part_b`'s result: the one-at-a-time sweep with the CRB (numeric and closed form)."""
+    lines = [
+        f"\n(b) sweep around the reference (one parameter at a time), bridgecam R = {b['R']}, "
+        f"{b['n_seq']} sequences x {b['n_frames']} frames per cell",
+        f"{'param':12s} {'value':>6s} {'rms/axis':>9s} {'disp/axis':>9s} {'sigma_rep':>9s} {'CRB':>9s} "
+        f"{'CRB_cf':>9s} {'ratio':>6s} {'subpix11':>9s} fail",
+    ]
+    for c in b["cells"]:
+        lines.append(
+            f"{c['param']:12s} {c['value']:6.1f} {_fmt(c['bridgecam_rms_axis_px'])} "
+            f"{_fmt(c['bridgecam_disp_rms_axis_px'])} "
+            f"{_fmt(c['reported_sigma_px'])} {_fmt(c['crb_axis_px'], 5)} {_fmt(c['crb_closed_form_axis_px'], 5)} "
+            f"{c['ratio_to_crb']:6.2f} {_fmt(c['subpix11_rms_axis_px'])} {c['bridgecam_failures']}"
+        )
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer samples (smoke run)")
@@ -339,40 +382,9 @@ def main(argv: list[str] | None = None) -> int:
     n_b, f_b = (3, 3) if args.quick else (10, 4)
     t0 = time.perf_counter()
     a = part_a(rng, n_a, f_a)
-    print(f"\n(a) reference condition: noise 2 DN, blur 1 px, contrast 190 DN, squares 80 px, rotations +-3 deg; "
-          f"{n_a} sequences x {f_a} frames x 2 corners = {2 * n_a * f_a} corners, {2 * n_a * (f_a - 1)} displacements "
-          f"(shifts up to +-2 px). bridgecam window R = {a['R']} px (auto: min(0.4*square, square/2 - 3 blur, 24)).")
-    print(f"    CRB per axis for R={a['R']}: numeric {a['crb_axis_px']:.5f} px (renderer finite differences, "
-          f"{min(6, n_a) * 2} corners), closed form {a['crb_closed_form_axis_px']:.5f} px")
-    hdr = (
-        f"{'method':24s} {'window':34s} {'rms/axis':>9s} {'radial':>9s} {'disp/axis':>9s} {'CRB/axis':>9s} "
-        f"{'ratio':>6s} {'dratio':>6s} fail"
-    )
-    print(hdr)
-    for k, v in a["rows"].items():
-        print(f"{k:24s} {v['window']:34s} {_fmt(v.get('rms_axis_px'))} {_fmt(v.get('rms_radial_px'))} "
-              f"{_fmt(v['disp_rms_axis_px'])} {_fmt(v['crb_axis_px'], 5)} {_fmt(v['ratio_to_crb'], 2):>6s} "
-              f"{_fmt(v['disp_ratio_to_crb'], 2):>6s} {v.get('failures', 0)}")
-    print(
-        "    ratio = rms/axis / CRB of that method's window; dratio = disp/axis / (sqrt2 * CRB); "
-        "pyidi gives displacements only"
-    )
+    print(format_part_a(a))
     b = part_b(rng, n_b, f_b)
-    print(
-        f"\n(b) sweep around the reference (one parameter at a time), bridgecam R = {b['R']}, "
-        f"{n_b} sequences x {f_b} frames per cell"
-    )
-    print(
-        f"{'param':12s} {'value':>6s} {'rms/axis':>9s} {'disp/axis':>9s} {'sigma_rep':>9s} {'CRB':>9s} "
-        f"{'CRB_cf':>9s} {'ratio':>6s} {'subpix11':>9s} fail"
-    )
-    for c in b["cells"]:
-        print(
-            f"{c['param']:12s} {c['value']:6.1f} {_fmt(c['bridgecam_rms_axis_px'])} "
-            f"{_fmt(c['bridgecam_disp_rms_axis_px'])} "
-            f"{_fmt(c['reported_sigma_px'])} {_fmt(c['crb_axis_px'], 5)} {_fmt(c['crb_closed_form_axis_px'], 5)} "
-            f"{c['ratio_to_crb']:6.2f} {_fmt(c['subpix11_rms_axis_px'])} {c['bridgecam_failures']}"
-        )
+    print(format_part_b(b))
     c = part_c(rng)
     print(f"\n(c) speed, one thread (NUMBA_NUM_THREADS={os.environ.get('NUMBA_NUM_THREADS')}, cv2.setNumThreads(1)), "
           f"{c['n_corners']} corners per frame, R = {c['R']}")

@@ -163,7 +163,7 @@ class DetectConfig(_Strict):
     half_window_px: int | None = Field(default=None, ge=4, le=64, description="corner-fit window half-size; auto when unset")
     search_margin_px: int = Field(default=80, ge=8, description="jump-search margin around the prediction")
     roi_margin_px: int = Field(
-        default=32, ge=4, le=2000,
+        default=64, ge=4, le=2000,
         description="ROI mode: margin around a tracked target's corner-fit windows in the regions capture sends",
     )
     min_contrast_dn: float = Field(default=15.0, gt=0, description="doubtful below this black-white contrast")
