@@ -297,6 +297,26 @@ def run_tasks(tasks: list[Task], workers: int) -> dict[str, dict[str, Any]]:
 Check = dict[str, Any]
 
 
+def report_speed(c: dict[str, Any], checks: list[Check]) -> list[str]:
+    """Detection speed, one thread: frames/s of Tracker.process for 10 targets, us per corner beside the peers."""
+    lines = [f"\n(c) speed, one thread (NUMBA_NUM_THREADS={os.environ.get('NUMBA_NUM_THREADS')}, cv2 1 thread), "
+             f"{c['n_corners']} corners per frame, bridgecam window R = {c['R']}"]
+    for k in ("bridgecam_warm_us_per_corner", "bridgecam_cold_us_per_corner", "bridgecam_warm_lk_window_us_per_corner",
+              "tracker_us_per_corner_all_in", "cornerSubPix11_us_per_corner", "chess_corners_us_per_corner",
+              "pyidi_lk_us_per_corner"):
+        lines.append(f"    {k:40s} {c[k]:9.1f} us")
+    fps = c["tracker_fps_10_targets"]
+    ok_fps = fps >= 180 and c["tracker_all_ok"]
+    lines.append(f"    Tracker.process, 10 targets (20 corners): {fps:.0f} frames/s (>= 180) {_pf(ok_fps)}")
+    checks.append(_check("speed", "Tracker.process 10 targets frames/s", fps, ">= 180", ok_fps))
+    ours, lk = c["bridgecam_warm_lk_window_us_per_corner"], c["pyidi_lk_us_per_corner"]
+    ok_lk = ours < lk
+    lines.append(f"    bridgecam vs pyidi LK at the same {c['lk_window']} window: {ours:.1f} vs {lk:.1f} us per point and "
+                 f"frame {_pf(ok_lk)}")
+    checks.append(_check("speed", f"bridgecam us/corner at pyidi's {c['lk_window']} window", ours, f"< {lk:.1f}", ok_lk))
+    return lines
+
+
 def _check(part: str, name: str, value: float, limit: str, ok: bool) -> Check:
     return {"part": part, "name": name, "value": value, "limit": limit, "pass": bool(ok)}
 
@@ -541,12 +561,19 @@ def main(argv: list[str] | None = None) -> int:
     log.info("%d tasks on %d workers (NUMBA_NUM_THREADS=%s)", len(tasks), args.workers,
              os.environ.get("NUMBA_NUM_THREADS"))
     done = run_tasks(tasks, args.workers)
+    speed = None
+    if "corners" in parts:
+        # speed is measured alone, after the pool, on one thread (the issue's "on one core")
+        log.info("corner speed (one thread)")
+        speed = corners_bench.part_c(np.random.default_rng(plan.seed + 2))
     wall = time.perf_counter() - t0
 
     checks: list[Check] = []
     lines = [f"bridgecam accuracy benchmark ({'quick' if plan.quick else 'full'}; {args.workers} workers)"]
     if "corners" in parts:
         lines += report_corners(done["corners"])
+    if speed is not None:
+        lines += report_speed(speed, checks)
     if "compensation" in parts:
         lines += report_compensation(done["comp"], checks)
     if "e2e" in parts:
@@ -564,6 +591,7 @@ def main(argv: list[str] | None = None) -> int:
                      f"({e2e_s / e2e_frames:.3f} s/frame incl. tracking and compensation)")
     print("\n".join(lines))
     res = {
+        "speed": speed,
         "quick": plan.quick,
         "workers": args.workers,
         "parts": sorted(parts),

@@ -277,6 +277,14 @@ def part_c(rng):
     for k in range(reps // 3):
         fit_xcorners(frames[k % 4], g, R)
     res["bridgecam_cold_us_per_corner"] = (time.perf_counter() - t) / (reps // 3) / n * 1e6
+    # the same window as pyidi's LK roi (LK_ROI x LK_ROI), for the per-point cost comparison
+    r_lk = LK_ROI // 2
+    prev = fit_xcorners(frames[0], g, r_lk)
+    t = time.perf_counter()
+    for k in range(reps):
+        prev = fit_xcorners(frames[k % 4], prev.xy_px, r_lk, init=prev)
+    res["bridgecam_warm_lk_window_us_per_corner"] = (time.perf_counter() - t) / reps / n * 1e6
+    res["lk_window"] = f"{LK_ROI}x{LK_ROI}"
     crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-5)
     t = time.perf_counter()
     for k in range(reps):
@@ -388,7 +396,8 @@ def main(argv: list[str] | None = None) -> int:
     c = part_c(rng)
     print(f"\n(c) speed, one thread (NUMBA_NUM_THREADS={os.environ.get('NUMBA_NUM_THREADS')}, cv2.setNumThreads(1)), "
           f"{c['n_corners']} corners per frame, R = {c['R']}")
-    for k in ("bridgecam_warm_us_per_corner", "bridgecam_cold_us_per_corner", "cornerSubPix11_us_per_corner",
+    for k in ("bridgecam_warm_us_per_corner", "bridgecam_cold_us_per_corner", "bridgecam_warm_lk_window_us_per_corner",
+              "cornerSubPix11_us_per_corner",
               "chess_corners_us_per_corner", "pyidi_lk_us_per_corner", "tracker_us_per_corner_all_in"):
         print(f"    {k:34s} {c[k]:9.1f} us")
     print(f"    Tracker.process, 10 targets (1800x540 frames): {c['tracker_fps_10_targets']:.0f} frames/s "
