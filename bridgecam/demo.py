@@ -51,7 +51,10 @@ def run(args: argparse.Namespace) -> int:
     data = site.model_dump(mode="json", exclude_none=True)
     data["compensation"]["also_compute"] = ["paper", "none"]
     data["source"] = {"kind": "synthetic", "scenario": args.scenario, "pace": "fast"}
-    data["alarms"] = [{"target": t.id, "max_abs_mm": 4.0} for t in site.targets if t.role.value == "measuring"][:1]
+    # the bridge model moves smoothly (no shocks): a small ROI margin keeps the crops, and the rendering, small
+    data["detect"] = {**data.get("detect", {}), "roi_margin_px": 24}
+    meas = [t.id for t in site.targets if t.role.value == "measuring"]
+    data["alarms"] = [{"target": meas[len(meas) // 2], "max_abs_mm": 4.0, "max_rate_mm_per_s": 400.0}] if meas else []
     from bridgecam.schemas.site import parse_site
 
     site = parse_site(data)
