@@ -122,6 +122,11 @@ def test_pier_and_central_routers_linked_carry_regions_of_interest_to_the_centra
         start("capture", "capture", site, "--connect", f"tcp/127.0.0.1:{pier}", "--roi")
         assert procs["capture"].wait(timeout=120) == 0
         time.sleep(3.0)
+        # the store's history queryable answers over Zenoh (through the central router)
+        q = _bc("query", "--bridge", "sim", "--stream", "displacements", "--target", "T3", "--format", "csv",
+                "--output", str(tmp_path / "h.csv"), "--connect", f"tcp/127.0.0.1:{central}", "--timeout-s", "20")
+        hist = pl.read_csv(tmp_path / "h.csv")
+        assert set(hist["target_id"].to_list()) == {"T3"} and hist.height == 8 * 2, q.stderr
     finally:
         for name in ("capture", "detect", "compensate", "store", "router-pier", "router-central"):
             p = procs.get(name)
@@ -183,3 +188,20 @@ def test_process_offline_writes_the_same_numbers_as_the_services(recorded: Path,
     assert off.height == live.height == 8 * 5 * 2
     np.testing.assert_allclose(off["dx_mm"].to_numpy(), live["dx_mm"].to_numpy(), atol=1e-9, equal_nan=True)
     np.testing.assert_allclose(off["dy_mm"].to_numpy(), live["dy_mm"].to_numpy(), atol=1e-9, equal_nan=True)
+
+
+def test_process_counts_and_reports_a_corrupt_frame_and_keeps_going(recorded: Path, tmp_path: Path) -> None:
+    import shutil
+
+    frames = tmp_path / "frames"
+    shutil.copytree(recorded / "frames", frames)
+    pngs = sorted(frames.glob("*.png"))
+    pngs[3].write_bytes(pngs[3].read_bytes()[:200])  # truncated file
+    (frames / "frame_000004.png").write_bytes(b"not an image at all")
+    p = _bc("process", str(recorded / "site.toml"), "--source", str(frames), "--out", str(tmp_path / "o"))
+    assert "2 rejected" in p.stdout, p.stdout
+    ev = pl.read_parquet(tmp_path / "o" / "events.parquet")
+    bad = ev.filter(pl.col("kind") == "bad_frame")
+    assert bad.height == 2 and "corrupt or truncated" in bad["message"][0]
+    disp = pl.read_parquet(tmp_path / "o" / "displacements.parquet")
+    assert sorted(disp["seq"].unique().to_list()) == [0, 1, 2, 5, 6, 7]  # the others are kept, none invented
