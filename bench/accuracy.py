@@ -27,19 +27,19 @@ import os
 
 os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 
-import argparse  # noqa: E402
-import json  # noqa: E402
-import logging  # noqa: E402
-import math  # noqa: E402
-import multiprocessing as mp  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-from collections.abc import Callable  # noqa: E402
-from dataclasses import dataclass, field  # noqa: E402
-from pathlib import Path  # noqa: E402
-from typing import Any  # noqa: E402
+import argparse
+import json
+import logging
+import math
+import multiprocessing as mp
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
 
-import numpy as np  # noqa: E402
+import numpy as np
 
 BENCH = Path(__file__).resolve().parent
 sys.path.insert(0, str(BENCH.parent))
@@ -144,8 +144,9 @@ def _values(results: list[FrameResult]) -> dict[tuple[int, str, str], tuple[floa
     }
 
 
-def _max_diff(a: dict[tuple[int, str, str], tuple[float, float]], b: dict[tuple[int, str, str], tuple[float, float]],
-              method: str) -> tuple[float, int]:
+def _max_diff(
+    a: dict[tuple[int, str, str], tuple[float, float]], b: dict[tuple[int, str, str], tuple[float, float]], method: str
+) -> tuple[float, int]:
     """Largest |a - b| (mm, x or y) over the records of ``method``, and how many records differ in NaN-ness."""
     worst, mismatch = 0.0, 0
     for k, va in a.items():
@@ -254,19 +255,37 @@ def make_tasks(plan: Plan, parts: set[str], s_per_frame: float) -> list[Task]:
     if "compensation" in parts:
         for name in COMP_RATIO_ROWS + COMP_ABS_ROWS:
             oop = name == "out-of-plane"
-            tasks.append(Task("comp", name, {"name": name, "frames": plan.comp_frames, "out_of_plane": oop,
-                                             "window_s": 0.0 if oop else None}, 0.02 * plan.comp_frames))
+            tasks.append(
+                Task(
+                    "comp",
+                    name,
+                    {"name": name, "frames": plan.comp_frames, "out_of_plane": oop, "window_s": 0.0 if oop else None},
+                    0.02 * plan.comp_frames,
+                )
+            )
     if "e2e" in parts:
         for name in SLIDE + OUTDOOR + BRIDGE:
             n = plan.frames[_group(name)]
             c = n * s_per_frame * (1.3 if name.startswith("slide") else 1.0)
             tasks.append(Task("e2e", name, {"name": name, "overrides": {}, "count": n, "tilt": True}, c * 1.1))
-            tasks.append(Task("e2e", f"{name}@still", {"name": name, "overrides": {"motion_scale": 0.0}, "count": n,
-                                                       "tilt": False}, c))
+            tasks.append(
+                Task(
+                    "e2e",
+                    f"{name}@still",
+                    {"name": name, "overrides": {"motion_scale": 0.0}, "count": n, "tilt": False},
+                    c,
+                )
+            )
         for name in OUTDOOR:
             n = plan.frames["outdoor"]
-            tasks.append(Task("e2e", f"{name}-haze", {"name": f"{name}-haze", "overrides": {}, "count": n,
-                                                      "tilt": False}, n * s_per_frame))
+            tasks.append(
+                Task(
+                    "e2e",
+                    f"{name}-haze",
+                    {"name": f"{name}-haze", "overrides": {}, "count": n, "tilt": False},
+                    n * s_per_frame,
+                )
+            )
     return sorted(tasks, key=lambda t: -t.cost_s)
 
 
@@ -278,8 +297,7 @@ def run_tasks(tasks: list[Task], workers: int) -> dict[str, dict[str, Any]]:
         part = "corners" if kind.startswith("corners") else kind
         done[part][key] = out
         done["task_wall_s"][f"{kind}:{key}"] = wall
-        log.info("[%2d/%d] %-10s %-24s %6.1f s (t = %5.0f s)", k, len(tasks), kind, key, wall,
-                 time.perf_counter() - t0)
+        log.info("[%2d/%d] %-10s %-24s %6.1f s (t = %5.0f s)", k, len(tasks), kind, key, wall, time.perf_counter() - t0)
 
     if workers <= 1:
         _worker_init()
@@ -299,11 +317,19 @@ Check = dict[str, Any]
 
 def report_speed(c: dict[str, Any], checks: list[Check]) -> list[str]:
     """Detection speed, one thread: frames/s of Tracker.process for 10 targets, us per corner beside the peers."""
-    lines = [f"\n(c) speed, one thread (NUMBA_NUM_THREADS={os.environ.get('NUMBA_NUM_THREADS')}, cv2 1 thread), "
-             f"{c['n_corners']} corners per frame, bridgecam window R = {c['R']}"]
-    for k in ("bridgecam_warm_us_per_corner", "bridgecam_cold_us_per_corner", "bridgecam_warm_lk_window_us_per_corner",
-              "tracker_us_per_corner_all_in", "cornerSubPix11_us_per_corner", "chess_corners_us_per_corner",
-              "pyidi_lk_us_per_corner"):
+    lines = [
+        f"\n(c) speed, one thread (NUMBA_NUM_THREADS={os.environ.get('NUMBA_NUM_THREADS')}, cv2 1 thread), "
+        f"{c['n_corners']} corners per frame, bridgecam window R = {c['R']}"
+    ]
+    for k in (
+        "bridgecam_warm_us_per_corner",
+        "bridgecam_cold_us_per_corner",
+        "bridgecam_warm_lk_window_us_per_corner",
+        "tracker_us_per_corner_all_in",
+        "cornerSubPix11_us_per_corner",
+        "chess_corners_us_per_corner",
+        "pyidi_lk_us_per_corner",
+    ):
         lines.append(f"    {k:40s} {c[k]:9.1f} us")
     fps = c["tracker_fps_10_targets"]
     ok_fps = fps >= 180 and c["tracker_all_ok"]
@@ -311,9 +337,13 @@ def report_speed(c: dict[str, Any], checks: list[Check]) -> list[str]:
     checks.append(_check("speed", "Tracker.process 10 targets frames/s", fps, ">= 180", ok_fps))
     ours, lk = c["bridgecam_warm_lk_window_us_per_corner"], c["pyidi_lk_us_per_corner"]
     ok_lk = ours < lk
-    lines.append(f"    bridgecam vs pyidi LK at the same {c['lk_window']} window: {ours:.1f} vs {lk:.1f} us per point and "
-                 f"frame {_pf(ok_lk)}")
-    checks.append(_check("speed", f"bridgecam us/corner at pyidi's {c['lk_window']} window", ours, f"< {lk:.1f}", ok_lk))
+    lines.append(
+        f"    bridgecam vs pyidi LK at the same {c['lk_window']} window: {ours:.1f} vs {lk:.1f} us per point and "
+        f"frame {_pf(ok_lk)}"
+    )
+    checks.append(
+        _check("speed", f"bridgecam us/corner at pyidi's {c['lk_window']} window", ours, f"< {lk:.1f}", ok_lk)
+    )
     return lines
 
 
@@ -376,8 +406,15 @@ def report_compensation(res: dict[str, Any], checks: list[Check]) -> list[str]:
             pp, pfl = _pf(okp), _pf(okf)
         else:
             okf = r["full_pose"]["max_mm"] <= FULL_ABS_LIMIT_MM
-            checks.append(_check("compensation", f"{name} full_pose max abs mm", r["full_pose"]["max_mm"],
-                                 f"<= {FULL_ABS_LIMIT_MM}", okf))
+            checks.append(
+                _check(
+                    "compensation",
+                    f"{name} full_pose max abs mm",
+                    r["full_pose"]["max_mm"],
+                    f"<= {FULL_ABS_LIMIT_MM}",
+                    okf,
+                )
+            )
             pp, pfl = "", _pf(okf)
         lines.append(
             f"{name:14s} {_xy(r['none']['rmse_x_mm'], r['none']['rmse_y_mm'], 3):>15s} | "
@@ -396,22 +433,28 @@ def _frames_note(runs: dict[str, Any], names: list[str]) -> str:
         return ""
     a = r[0]
     step = (a["frame_indices"][-1] - a["frame_indices"][0]) / max(a["n_eval_frames"] - 1, 1)
-    return (f"{a['n_eval_frames']} of {a['scenario_n_frames']} frames per run ({a['fps']:g} fps), every ~{step:.0f}th "
-            f"frame, {a['frame_spacing_s']:.2f} s apart, frame 0 (reference) first; errors over frames 1..N-1")
+    return (
+        f"{a['n_eval_frames']} of {a['scenario_n_frames']} frames per run ({a['fps']:g} fps), every ~{step:.0f}th "
+        f"frame, {a['frame_spacing_s']:.2f} s apart, frame 0 (reference) first; errors over frames 1..N-1"
+    )
 
 
 def report_e2e(runs: dict[str, Any], checks: list[Check]) -> list[str]:
     lines = ["\n=== 3. End to end: rendered frames -> Tracker -> Compensator (bridgecam.evaluate), RMSE mm x/y ==="]
-    lines.append("RMSE over all measuring targets and frames (frame 0 excluded: zero by construction). "
-                 "'fp' = full_pose (primary), 'pm' = the paper's method (also_compute), "
-                 "'without' = method none (Eq. 2).")
+    lines.append(
+        "RMSE over all measuring targets and frames (frame 0 excluded: zero by construction). "
+        "'fp' = full_pose (primary), 'pm' = the paper's method (also_compute), "
+        "'without' = method none (Eq. 2)."
+    )
     lines.append("Frames: outdoor " + _frames_note(runs, OUTDOOR) + ".")
     lines.append("        slide   " + _frames_note(runs, SLIDE) + ".")
     lines.append("        bridge  " + _frames_note(runs, BRIDGE) + ".")
     # ---- Table 1
     lines.append("\n(3a) Table 1 layout (METHOD.md §5.2): outdoor static runs, no heat haze")
-    hdr = (f"{'d, L':12s}| {'paper: with':>11s} {'without':>10s} {'red. %':>7s} | {'fp with':>11s} {'pm with':>11s} "
-           f"{'without':>11s} {'(exact)':>11s} {'fp red. %':>11s} {'pm red. %':>11s} lost")
+    hdr = (
+        f"{'d, L':12s}| {'paper: with':>11s} {'without':>10s} {'red. %':>7s} | {'fp with':>11s} {'pm with':>11s} "
+        f"{'without':>11s} {'(exact)':>11s} {'fp red. %':>11s} {'pm red. %':>11s} lost"
+    )
     lines.append(hdr)
     for (d, L), name in zip(PAPER_UNCORRECTED_RMSE_MM, OUTDOOR):
         if name not in runs:
@@ -433,8 +476,10 @@ def report_e2e(runs: dict[str, Any], checks: list[Check]) -> list[str]:
     lines.append("    (exact) = uncorrected RMSE from exact projections over the same frames (sampling vs detection).")
     # ---- slide + bridge
     lines.append("\n(3b) Slide table (METHOD.md §5.1) and bridge model (§5.3)")
-    lines.append(f"{'run':14s}| {'paper':>14s} | {'fp with':>11s} {'fp max':>7s} {'pm with':>11s} {'pm max':>7s} "
-                 f"{'without':>12s} {'fp red. %':>11s} {'pm red. %':>11s} lost")
+    lines.append(
+        f"{'run':14s}| {'paper':>14s} | {'fp with':>11s} {'fp max':>7s} {'pm with':>11s} {'pm max':>7s} "
+        f"{'without':>12s} {'fp red. %':>11s} {'pm red. %':>11s} lost"
+    )
     for name in SLIDE + BRIDGE:
         if name not in runs:
             continue
@@ -448,14 +493,19 @@ def report_e2e(runs: dict[str, Any], checks: list[Check]) -> list[str]:
             f"{_pct(r['paper']['reduction_x']):>5s}/{_pct(r['paper']['reduction_y']):<5s} "
             f"{sum(runs[name]['lost_frames'].values())}"
         )
-    lines.append("    reduction is meaningless on an axis the run does not move (uncorrected ~0.01 mm, at the noise "
-                 "floor).")
+    lines.append(
+        "    reduction is meaningless on an axis the run does not move (uncorrected ~0.01 mm, at the noise floor)."
+    )
     # ---- requirement checks
-    lines.append(f"\n(3c) Requirements. uncorr = measured uncorrected / paper's 'without' (within +-{UNCORR_TOL:.0%}); "
-                 f"reduction >= {REDUCTION_MIN:.0%} (outdoor, both axes); floor = corrected / still-camera corrected "
-                 f"(<= {FLOOR_FACTOR}, both axes)")
-    lines.append(f"{'run':14s} {'uncorr x/y':>11s} {'':4s} | {'fp red.':7s} {'pm red.':7s} | "
-                 f"{'fp still x/y':>13s} {'fp floor x/y':>12s} {'':4s} | {'pm still x/y':>13s} {'pm floor x/y':>12s}")
+    lines.append(
+        f"\n(3c) Requirements. uncorr = measured uncorrected / paper's 'without' (within +-{UNCORR_TOL:.0%}); "
+        f"reduction >= {REDUCTION_MIN:.0%} (outdoor, both axes); floor = corrected / still-camera corrected "
+        f"(<= {FLOOR_FACTOR}, both axes)"
+    )
+    lines.append(
+        f"{'run':14s} {'uncorr x/y':>11s} {'':4s} | {'fp red.':7s} {'pm red.':7s} | "
+        f"{'fp still x/y':>13s} {'fp floor x/y':>12s} {'':4s} | {'pm still x/y':>13s} {'pm floor x/y':>12s}"
+    )
     for name in SLIDE + OUTDOOR + BRIDGE:
         if name not in runs:
             continue
@@ -466,8 +516,15 @@ def report_e2e(runs: dict[str, Any], checks: list[Check]) -> list[str]:
             pwo = PAPER_UNCORRECTED_RMSE_MM[key]  # type: ignore[index]
             q = (r["none"]["rmse_x_mm"] / pwo[0], r["none"]["rmse_y_mm"] / pwo[1])
             ok = all(abs(v - 1) <= UNCORR_TOL for v in q)
-            checks.append(_check("e2e", f"{name} uncorrected / paper (x, y)", max(q, key=lambda v: abs(v - 1)),
-                                 f"1 +- {UNCORR_TOL}", ok))
+            checks.append(
+                _check(
+                    "e2e",
+                    f"{name} uncorrected / paper (x, y)",
+                    max(q, key=lambda v: abs(v - 1)),
+                    f"1 +- {UNCORR_TOL}",
+                    ok,
+                )
+            )
             cells.append(f"{_xy(*q, 2):>11s} {_pf(ok):4s} |")
             for m in METHODS:
                 red = min(r[m]["reduction_x"], r[m]["reduction_y"])
@@ -493,10 +550,14 @@ def report_e2e(runs: dict[str, Any], checks: list[Check]) -> list[str]:
     # ---- haze
     haze = [n for n in OUTDOOR if f"{n}-haze" in runs]
     if haze:
-        lines.append("\n(3d) Outdoor runs with heat haze (DEFAULT_HAZE: 0.1 px rms at 50 m, ~sqrt(distance), 0.15 s), "
-                     "beside the paper's 'with compensation' column")
-        lines.append(f"{'d, L':12s}| {'paper with':>10s} | {'fp with':>11s} {'pm with':>11s} {'without':>11s} "
-                     f"{'fp red. %':>11s} {'pm red. %':>11s} {'fp/paper':>9s} lost")
+        lines.append(
+            "\n(3d) Outdoor runs with heat haze (DEFAULT_HAZE: 0.1 px rms at 50 m, ~sqrt(distance), 0.15 s), "
+            "beside the paper's 'with compensation' column"
+        )
+        lines.append(
+            f"{'d, L':12s}| {'paper with':>10s} | {'fp with':>11s} {'pm with':>11s} {'without':>11s} "
+            f"{'fp red. %':>11s} {'pm red. %':>11s} {'fp/paper':>9s} lost"
+        )
         for (d, L), name in zip(PAPER_UNCORRECTED_RMSE_MM, OUTDOOR):
             if name not in haze:
                 continue
@@ -515,11 +576,15 @@ def report_e2e(runs: dict[str, Any], checks: list[Check]) -> list[str]:
     # ---- tilt
     tilt = [n for n in SLIDE + OUTDOOR + BRIDGE if n in runs and "tilt" in runs[n]]
     if tilt:
-        lines.append(f"\n(3e) Tilt sensitivity: the kept observations re-compensated with the configured tilt alpha "
-                     f"+-{TILT_DELTA_DEG} deg (no re-rendering); max |change| of any corrected dx/dy, mm "
-                     f"(limit {TILT_LIMIT_MM} mm)")
-        lines.append(f"{'run':14s} {'alpha':>5s} | {'fp -0.2':>8s} {'fp +0.2':>8s} {'':4s} | {'pm -0.2':>8s} "
-                     f"{'pm +0.2':>8s} {'':4s} | recompute")
+        lines.append(
+            f"\n(3e) Tilt sensitivity: the kept observations re-compensated with the configured tilt alpha "
+            f"+-{TILT_DELTA_DEG} deg (no re-rendering); max |change| of any corrected dx/dy, mm "
+            f"(limit {TILT_LIMIT_MM} mm)"
+        )
+        lines.append(
+            f"{'run':14s} {'alpha':>5s} | {'fp -0.2':>8s} {'fp +0.2':>8s} {'':4s} | {'pm -0.2':>8s} "
+            f"{'pm +0.2':>8s} {'':4s} | recompute"
+        )
         for name in tilt:
             t = runs[name]["tilt"]
             cells = [f"{name:14s} {t['alpha_deg']:5.2f} |"]
@@ -527,8 +592,11 @@ def report_e2e(runs: dict[str, Any], checks: list[Check]) -> list[str]:
                 vals = [t[f"{dd:+.1f}"][m]["max_diff_mm"] for dd in (-TILT_DELTA_DEG, TILT_DELTA_DEG)]
                 mism = sum(t[f"{dd:+.1f}"][m]["nan_mismatch"] for dd in (-TILT_DELTA_DEG, TILT_DELTA_DEG))
                 ok = max(vals) <= TILT_LIMIT_MM and mism == 0
-                checks.append(_check("e2e", f"{name} {m} tilt +-{TILT_DELTA_DEG} max change mm", max(vals),
-                                     f"<= {TILT_LIMIT_MM}", ok))
+                checks.append(
+                    _check(
+                        "e2e", f"{name} {m} tilt +-{TILT_DELTA_DEG} max change mm", max(vals), f"<= {TILT_LIMIT_MM}", ok
+                    )
+                )
                 cells.append(f"{_f(vals[0], 4):>8s} {_f(vals[1], 4):>8s} {_pf(ok):4s} |")
             cells.append(f"{t['recompute_max_diff_mm']:.1e}")
             lines.append(" ".join(cells))
@@ -558,8 +626,9 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     s_per_frame = 0.2  # only orders the queue (longest first)
     tasks = make_tasks(plan, parts, s_per_frame)
-    log.info("%d tasks on %d workers (NUMBA_NUM_THREADS=%s)", len(tasks), args.workers,
-             os.environ.get("NUMBA_NUM_THREADS"))
+    log.info(
+        "%d tasks on %d workers (NUMBA_NUM_THREADS=%s)", len(tasks), args.workers, os.environ.get("NUMBA_NUM_THREADS")
+    )
     done = run_tasks(tasks, args.workers)
     speed = None
     if "corners" in parts:
@@ -579,30 +648,44 @@ def main(argv: list[str] | None = None) -> int:
     if "e2e" in parts:
         lines += report_e2e(done["e2e"], checks)
     n_fail = sum(not c["pass"] for c in checks)
-    lines.append(f"\n=== Summary: {len(checks) - n_fail} PASS, {n_fail} FAIL of {len(checks)} checks; wall time "
-                 f"{wall:.0f} s ===")
+    lines.append(
+        f"\n=== Summary: {len(checks) - n_fail} PASS, {n_fail} FAIL of {len(checks)} checks; wall time {wall:.0f} s ==="
+    )
     for c in checks:
         if not c["pass"]:
             lines.append(f"    FAIL {c['part']:12s} {c['name']:50s} {c['value']:.6g} (limit {c['limit']})")
     e2e_frames = sum(r["n_eval_frames"] for r in done["e2e"].values())
     e2e_s = sum(r["eval_s"] for r in done["e2e"].values())
     if e2e_frames:
-        lines.append(f"    end to end: {e2e_frames} frames rendered and measured in {e2e_s:.0f} worker-s "
-                     f"({e2e_s / e2e_frames:.3f} s/frame incl. tracking and compensation)")
+        lines.append(
+            f"    end to end: {e2e_frames} frames rendered and measured in {e2e_s:.0f} worker-s "
+            f"({e2e_s / e2e_frames:.3f} s/frame incl. tracking and compensation)"
+        )
     print("\n".join(lines))
     res = {
         "speed": speed,
         "quick": plan.quick,
         "workers": args.workers,
         "parts": sorted(parts),
-        "plan": {"corners_a": plan.corners_a, "corners_b": plan.corners_b, "compensation_frames": plan.comp_frames,
-                 "e2e_frames_per_run": plan.frames, "corner_seed": plan.seed,
-                 "subsampling": "frames spread evenly over each run with bridgecam.evaluate.subsample, frame 0 first; "
-                                "RMSE excludes frame 0"},
-        "limits": {"paper_ratio": PAPER_RATIO_LIMIT, "full_pose_ratio": FULL_RATIO_LIMIT,
-                   "full_pose_abs_mm": FULL_ABS_LIMIT_MM, "uncorrected_tolerance": UNCORR_TOL,
-                   "reduction_min": REDUCTION_MIN, "floor_factor": FLOOR_FACTOR, "tilt_delta_deg": TILT_DELTA_DEG,
-                   "tilt_limit_mm": TILT_LIMIT_MM},
+        "plan": {
+            "corners_a": plan.corners_a,
+            "corners_b": plan.corners_b,
+            "compensation_frames": plan.comp_frames,
+            "e2e_frames_per_run": plan.frames,
+            "corner_seed": plan.seed,
+            "subsampling": "frames spread evenly over each run with bridgecam.evaluate.subsample, frame 0 first; "
+            "RMSE excludes frame 0",
+        },
+        "limits": {
+            "paper_ratio": PAPER_RATIO_LIMIT,
+            "full_pose_ratio": FULL_RATIO_LIMIT,
+            "full_pose_abs_mm": FULL_ABS_LIMIT_MM,
+            "uncorrected_tolerance": UNCORR_TOL,
+            "reduction_min": REDUCTION_MIN,
+            "floor_factor": FLOOR_FACTOR,
+            "tilt_delta_deg": TILT_DELTA_DEG,
+            "tilt_limit_mm": TILT_LIMIT_MM,
+        },
         "corners": done["corners"],
         "compensation": done["comp"],
         "e2e": done["e2e"],

@@ -144,8 +144,14 @@ def sim_scenario(
     corners = scene.corners_series_px(idx)
     truth = {t.id: np.array([scene.displacement_m(t.id, i) * 1e3 for i in idx]) for t in scene.targets}
     t_ns = np.array([scene.t_ns(i) for i in idx], dtype=np.int64)
-    out = run_series(site, corners, truth, out_of_plane=out_of_plane, out_of_plane_window_s=out_of_plane_window_s,
-                     t_ns=t_ns if spread else None)
+    out = run_series(
+        site,
+        corners,
+        truth,
+        out_of_plane=out_of_plane,
+        out_of_plane_window_s=out_of_plane_window_s,
+        t_ns=t_ns if spread else None,
+    )
     if spread:
         out["frame_indices"] = [int(i) for i in idx]
         out["scenario_n_frames"] = scene.n_frames

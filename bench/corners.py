@@ -21,30 +21,30 @@ import os
 
 os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 
-import argparse  # noqa: E402
-import json  # noqa: E402
-import logging  # noqa: E402
-import math  # noqa: E402
-import sys  # noqa: E402
-import tempfile  # noqa: E402
-import time  # noqa: E402
-import warnings  # noqa: E402
-from pathlib import Path  # noqa: E402
+import argparse
+import json
+import logging
+import math
+import sys
+import tempfile
+import time
+import warnings
+from pathlib import Path
 
-import cv2  # noqa: E402
-import numpy as np  # noqa: E402
+import cv2
+import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bridgecam.services.detect.frameview import FullFrame  # noqa: E402
-from bridgecam.services.detect.tracker import Tracker  # noqa: E402
-from bridgecam.services.detect.xcorner import (  # noqa: E402
+from bridgecam.services.detect.frameview import FullFrame
+from bridgecam.services.detect.tracker import Tracker
+from bridgecam.services.detect.xcorner import (
     auto_half_window_px,
     crb_xcorner_closed_form_px,
     crb_xcorner_px,
     fit_xcorners,
 )
-from bridgecam.sim.render import board_facing, render  # noqa: E402
+from bridgecam.sim.render import board_facing, render
 
 log = logging.getLogger("bench.corners")
 cv2.setNumThreads(1)
@@ -56,8 +56,9 @@ LK_ROI = 21
 
 
 # ------------------------------------------------------------------------------------------------- scenes
-def make_sequences(n_seq: int, n_frames: int, rng: np.random.Generator, *, square_px=80.0, noise=2.0, blur=1.0,
-                   black=30.0, white=220.0):
+def make_sequences(
+    n_seq: int, n_frames: int, rng: np.random.Generator, *, square_px=80.0, noise=2.0, blur=1.0, black=30.0, white=220.0
+):
     """n_seq sequences of n_frames frames: one board at a random sub-pixel position and rotation, then shifted
     by known random sub-pixel amounts (frame 0 is the reference of the displacements)."""
     seqs = []
@@ -70,8 +71,16 @@ def make_sequences(n_seq: int, n_frames: int, rng: np.random.Generator, *, squar
             b = board_facing(centre + s, square_px, angle_deg=angle, black_dn=black, white_dn=white, blur_sigma_px=blur)
             frames.append(render(CROP_HW, [b], read_noise_dn=noise, rng=rng))
             truth.append(b.inner_corners_px())
-        seqs.append({"frames": frames, "truth": np.array(truth), "centre": centre, "angle": angle, "shifts": shifts,
-                     "params": dict(square_px=square_px, blur=blur, black=black, white=white)})
+        seqs.append(
+            {
+                "frames": frames,
+                "truth": np.array(truth),
+                "centre": centre,
+                "angle": angle,
+                "shifts": shifts,
+                "params": dict(square_px=square_px, blur=blur, black=black, white=white),
+            }
+        )
     return seqs
 
 
@@ -109,8 +118,18 @@ def run_subpix(seqs, win, rng):
 def chess_detector(radius: int):
     import chess_corners as cc
 
-    cfg = cc.DetectorConfig.from_dict({"strategy": {"chess": {"refiner": {"saddle_point": {
-        "radius": radius, "det_margin": 0.001, "max_offset": 1.5, "min_abs_det": 1e-4}}, "ring": "canonical"}}})
+    cfg = cc.DetectorConfig.from_dict(
+        {
+            "strategy": {
+                "chess": {
+                    "refiner": {
+                        "saddle_point": {"radius": radius, "det_margin": 0.001, "max_offset": 1.5, "min_abs_det": 1e-4}
+                    },
+                    "ring": "canonical",
+                }
+            }
+        }
+    )
     return cc.Detector(cfg)
 
 
@@ -185,8 +204,14 @@ def numeric_crb(seqs, R, noise, n_sub):
         pr = s["params"]
 
         def rend(dx, dy, s=s, pr=pr):
-            b = board_facing(s["centre"] + (dx, dy), pr["square_px"], angle_deg=s["angle"], black_dn=pr["black"],
-                             white_dn=pr["white"], blur_sigma_px=pr["blur"])
+            b = board_facing(
+                s["centre"] + (dx, dy),
+                pr["square_px"],
+                angle_deg=s["angle"],
+                black_dn=pr["black"],
+                white_dn=pr["white"],
+                blur_sigma_px=pr["blur"],
+            )
             return render(CROP_HW, [b], quantize=False)
 
         for c in s["truth"][0]:
@@ -201,8 +226,11 @@ def part_a(rng, n_seq, n_frames):
     crb = numeric_crb(seqs, R, 2.0, n_sub=min(6, n_seq))
     crb_closed = crb_xcorner_closed_form_px(190.0, 2.0, 1.0, R)
     rows = {}
-    rows["bridgecam"] = {**metrics(seqs, run_bridgecam(seqs, R, rng)), "window": f"R={R} ({2 * R + 1}x{2 * R + 1})",
-                         "crb_axis_px": crb}
+    rows["bridgecam"] = {
+        **metrics(seqs, run_bridgecam(seqs, R, rng)),
+        "window": f"R={R} ({2 * R + 1}x{2 * R + 1})",
+        "crb_axis_px": crb,
+    }
     best = None
     for w in SUBPIX_WINDOWS:
         m = metrics(seqs, run_subpix(seqs, w, rng))
@@ -227,8 +255,16 @@ def part_a(rng, n_seq, n_frames):
         c = v["crb_axis_px"]
         v["ratio_to_crb"] = v["rms_axis_px"] / c if "rms_axis_px" in v and c == c else float("nan")
         v["disp_ratio_to_crb"] = v["disp_rms_axis_px"] / (math.sqrt(2) * c) if c == c else float("nan")
-    return {"R": R, "crb_axis_px": crb, "crb_closed_form_axis_px": crb_closed, "rows": rows, "best_subpix": best,
-            "best_chess": bestc, "n_seq": n_seq, "n_frames": n_frames}
+    return {
+        "R": R,
+        "crb_axis_px": crb,
+        "crb_closed_form_axis_px": crb_closed,
+        "rows": rows,
+        "best_subpix": best,
+        "best_chess": bestc,
+        "n_seq": n_seq,
+        "n_frames": n_frames,
+    }
 
 
 def part_b(rng, n_seq, n_frames):
@@ -246,11 +282,20 @@ def part_b(rng, n_seq, n_frames):
         contrast = kw.get("white", 220.0) - kw.get("black", 30.0)
         # reported uncertainty (mean of the fit's sigma) on the reference frames
         sig = float(np.nanmean([fit_xcorners(s["frames"][0], s["truth"][0], R).sigma_xy_px for s in seqs]))
-        out.append({"param": name, "value": val, "bridgecam_rms_axis_px": m["rms_axis_px"],
-                    "bridgecam_disp_rms_axis_px": m["disp_rms_axis_px"], "bridgecam_failures": m["failures"],
-                    "reported_sigma_px": sig, "crb_axis_px": crb,
-                    "crb_closed_form_axis_px": crb_xcorner_closed_form_px(contrast, noise, kw.get("blur", 1.0), R),
-                    "ratio_to_crb": m["rms_axis_px"] / crb, "subpix11_rms_axis_px": sp["rms_axis_px"]})
+        out.append(
+            {
+                "param": name,
+                "value": val,
+                "bridgecam_rms_axis_px": m["rms_axis_px"],
+                "bridgecam_disp_rms_axis_px": m["disp_rms_axis_px"],
+                "bridgecam_failures": m["failures"],
+                "reported_sigma_px": sig,
+                "crb_axis_px": crb,
+                "crb_closed_form_axis_px": crb_xcorner_closed_form_px(contrast, noise, kw.get("blur", 1.0), R),
+                "ratio_to_crb": m["rms_axis_px"] / crb,
+                "subpix11_rms_axis_px": sp["rms_axis_px"],
+            }
+        )
     return {"R": R, "cells": out, "n_seq": n_seq, "n_frames": n_frames}
 
 
@@ -311,12 +356,21 @@ def part_c(rng):
     # Tracker.process for 10 targets
     from bridgecam.schemas.site import parse_site
 
-    site = parse_site({"bridge": "bench", "camera": {"focal_length_mm": 50, "pixel_pitch_um": 3.45, "width_px": W,
-                       "height_px": H, "tilt_deg": 5},
-                       "targets": [{"id": f"T{k}", "role": "reference" if k < 2 else "measuring",
-                                    "approx_xy_px": (float(c[0]) + 8, float(c[1]) - 5)} for k, c in enumerate(centres)],
-                       "units": [{"id": "u", "references": ["T0", "T1"],
-                                  "measuring": [f"T{k}" for k in range(2, 10)]}]})
+    site = parse_site(
+        {
+            "bridge": "bench",
+            "camera": {"focal_length_mm": 50, "pixel_pitch_um": 3.45, "width_px": W, "height_px": H, "tilt_deg": 5},
+            "targets": [
+                {
+                    "id": f"T{k}",
+                    "role": "reference" if k < 2 else "measuring",
+                    "approx_xy_px": (float(c[0]) + 8, float(c[1]) - 5),
+                }
+                for k, c in enumerate(centres)
+            ],
+            "units": [{"id": "u", "references": ["T0", "T1"], "measuring": [f"T{k}" for k in range(2, 10)]}],
+        }
+    )
     tr = Tracker(site)
     tr.process(FullFrame(frames[0]), 0, 0)
     nfr = 150
@@ -394,20 +448,36 @@ def main(argv: list[str] | None = None) -> int:
     b = part_b(rng, n_b, f_b)
     print(format_part_b(b))
     c = part_c(rng)
-    print(f"\n(c) speed, one thread (NUMBA_NUM_THREADS={os.environ.get('NUMBA_NUM_THREADS')}, cv2.setNumThreads(1)), "
-          f"{c['n_corners']} corners per frame, R = {c['R']}")
-    for k in ("bridgecam_warm_us_per_corner", "bridgecam_cold_us_per_corner", "bridgecam_warm_lk_window_us_per_corner",
-              "cornerSubPix11_us_per_corner",
-              "chess_corners_us_per_corner", "pyidi_lk_us_per_corner", "tracker_us_per_corner_all_in"):
+    print(
+        f"\n(c) speed, one thread (NUMBA_NUM_THREADS={os.environ.get('NUMBA_NUM_THREADS')}, cv2.setNumThreads(1)), "
+        f"{c['n_corners']} corners per frame, R = {c['R']}"
+    )
+    for k in (
+        "bridgecam_warm_us_per_corner",
+        "bridgecam_cold_us_per_corner",
+        "bridgecam_warm_lk_window_us_per_corner",
+        "cornerSubPix11_us_per_corner",
+        "chess_corners_us_per_corner",
+        "pyidi_lk_us_per_corner",
+        "tracker_us_per_corner_all_in",
+    ):
         print(f"    {k:34s} {c[k]:9.1f} us")
-    print(f"    Tracker.process, 10 targets (1800x540 frames): {c['tracker_fps_10_targets']:.0f} frames/s "
-          f"(all OK: {c['tracker_all_ok']})")
+    print(
+        f"    Tracker.process, 10 targets (1800x540 frames): {c['tracker_fps_10_targets']:.0f} frames/s "
+        f"(all OK: {c['tracker_all_ok']})"
+    )
     print(
         "    chess-corners: detector + refiner on a 41x41 crop per corner; "
         "pyidi: per point per frame incl. its frame loop"
     )
-    res = {"a_accuracy": a, "b_sweep": b, "c_speed": c, "seed": args.seed, "quick": args.quick,
-           "runtime_s": time.perf_counter() - t0}
+    res = {
+        "a_accuracy": a,
+        "b_sweep": b,
+        "c_speed": c,
+        "seed": args.seed,
+        "quick": args.quick,
+        "runtime_s": time.perf_counter() - t0,
+    }
     OUT.parent.mkdir(parents=True, exist_ok=True)
     OUT.write_text(json.dumps(res, indent=1, default=float))
     print(f"\nwrote {OUT} in {res['runtime_s']:.0f} s")

@@ -27,8 +27,8 @@ from bridgecam.schemas.keys import Keys
 from bridgecam.services.capture.producer import Producer
 from bridgecam.services.common.runtime import Message, Service
 from bridgecam.services.common.zconfig import zenoh_config
-from bridgecam.services.detect.tracker import Tracker
 from bridgecam.services.detect.frameview import RoiFrame
+from bridgecam.services.detect.tracker import Tracker
 from bridgecam.services.supervisor import free_port
 from bridgecam.sim.scenarios import get_scenario, scene_site_config
 
@@ -50,11 +50,15 @@ def prerender(scenario: str, n: int) -> tuple[object, list[messages.RoiFrame], P
     regions = None
     while (cap := prod.next(regions)) is not None:
         frames.append(
-            messages.RoiFrame("bench", cap.seq, cap.t_capture_ns, site.camera.width_px, site.camera.height_px,
-                              cap.crops or [])
+            messages.RoiFrame(
+                "bench", cap.seq, cap.t_capture_ns, site.camera.width_px, site.camera.height_px, cap.crops or []
+            )
         )
-        tracker.process(RoiFrame([(c.x0, c.y0, c.pixels) for c in cap.crops or []],
-                                 (site.camera.height_px, site.camera.width_px)), cap.seq, cap.t_capture_ns)
+        tracker.process(
+            RoiFrame([(c.x0, c.y0, c.pixels) for c in cap.crops or []], (site.camera.height_px, site.camera.width_px)),
+            cap.seq,
+            cap.t_capture_ns,
+        )
         regions = [r[1:] for r in tracker.rois()]
     path = Path("/tmp") / f"bridgecam-bench-{os.getpid()}.toml"
     path.write_text(site.to_toml())
@@ -68,8 +72,9 @@ def run_once(site, frames, site_path: Path, paced_fps: float | None) -> dict[str
     procs = [subprocess.Popen([sys.executable, "-m", "bridgecam.cli", "router", "--listen", ep], env=env)]
     time.sleep(0.5)
     for name in ("compensate", "detect"):
-        procs.append(subprocess.Popen([sys.executable, "-m", "bridgecam.cli", name, str(site_path), "--connect", ep],
-                                      env=env))
+        procs.append(
+            subprocess.Popen([sys.executable, "-m", "bridgecam.cli", name, str(site_path), "--connect", ep], env=env)
+        )
     keys = Keys(site.bridge, site.camera.id)
     sent_ns: dict[int, int] = {}
     got_ns: dict[int, int] = {}
@@ -85,8 +90,10 @@ def run_once(site, frames, site_path: Path, paced_fps: float | None) -> dict[str
 
             svc.subscribe("displacements", on_disp)
             pub = svc.publisher("rois")
-            batches = [messages.roi_batch(f.crops, f.seq, f.t_capture_ns, "bench", f.frame_width, f.frame_height)
-                       for f in frames]
+            batches = [
+                messages.roi_batch(f.crops, f.seq, f.t_capture_ns, "bench", f.frame_width, f.frame_height)
+                for f in frames
+            ]
             t_start = [0.0]
             state = {"i": 0, "t_next": 0.0}
 
@@ -149,13 +156,17 @@ def main(argv: list[str] | None = None) -> int:
         "as fast as accepted": run_once(site, frames, path, None),
         f"paced at {fps:g} fps": run_once(site, frames, path, fps),
     }
-    print(f"\nStreaming pipeline: router + detect + compensate processes on TCP loopback, {ns.scenario}, "
-          f"{len(site.targets)} targets ({2 * len(site.targets)} corners), ROI frames of "
-          f"{rows['as fast as accepted']['roi_bytes_per_frame'] / 1024:.0f} KiB, methods full_pose + paper, 2 cores")
+    print(
+        f"\nStreaming pipeline: router + detect + compensate processes on TCP loopback, {ns.scenario}, "
+        f"{len(site.targets)} targets ({2 * len(site.targets)} corners), ROI frames of "
+        f"{rows['as fast as accepted']['roi_bytes_per_frame'] / 1024:.0f} KiB, methods full_pose + paper, 2 cores"
+    )
     print(f"{'run':24} {'sent':>6} {'received':>9} {'frames/s':>9} {'p50 ms':>8} {'p95 ms':>8} {'max ms':>8}")
     for name, r in rows.items():
-        print(f"{name:24} {r['frames_sent']:6d} {r['frames_received']:9d} {r['throughput_fps']:9.1f} "
-              f"{r['latency_p50_ms']:8.1f} {r['latency_p95_ms']:8.1f} {r['latency_max_ms']:8.1f}")
+        print(
+            f"{name:24} {r['frames_sent']:6d} {r['frames_received']:9d} {r['throughput_fps']:9.1f} "
+            f"{r['latency_p50_ms']:8.1f} {r['latency_p95_ms']:8.1f} {r['latency_max_ms']:8.1f}"
+        )
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps({"scenario": ns.scenario, "frames": ns.frames, "runs": rows}, indent=1))
     path.unlink(missing_ok=True)

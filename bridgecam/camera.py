@@ -153,7 +153,10 @@ class CameraModel:
         uv = np.asarray(px, dtype=np.float64).reshape(-1, 2)
         if self.has_lens_distortion:
             out = cv2.undistortPoints(
-                uv.reshape(-1, 1, 2), self.K, self.dist, criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-14)
+                uv.reshape(-1, 1, 2),
+                self.K,
+                self.dist,
+                criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-14),
             )
             return out.reshape(-1, 2)
         yt = (uv[:, 1] - self.K[1, 2]) / self.K[1, 1]

@@ -63,19 +63,30 @@ def run(args: argparse.Namespace) -> int:
 
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    router = Supervisor([ServiceSpec("router", bridgecam_argv("router", "--listen", endpoint),
-                                     log_path=out / "logs" / "router.log")])
+    router = Supervisor(
+        [ServiceSpec("router", bridgecam_argv("router", "--listen", endpoint), log_path=out / "logs" / "router.log")]
+    )
     router.start()
     time.sleep(0.5)
-    sink = f"web" if args.web else f"rrd:{out / 'bridgecam.rrd'}"
-    ns = argparse.Namespace(root=str(out / "store"), s3_endpoint=None, sink=sink, roi=not args.full_frames,
-                            frames=n_frames, pace="fast", no_view=False)
+    sink = "web" if args.web else f"rrd:{out / 'bridgecam.rrd'}"
+    ns = argparse.Namespace(
+        root=str(out / "store"),
+        s3_endpoint=None,
+        sink=sink,
+        roi=not args.full_frames,
+        frames=n_frames,
+        pace="fast",
+        no_view=False,
+    )
     extra = {"store": ["--commit-s", "2", "--journal", str(out / "journal")], "view": []}
     if args.web:
         extra["view"] = ["--web-port", str(args.web_port)]
     specs = service_specs(str(site_path), endpoint, ns, out / "logs", extra)
-    print(f"bridgecam demo: router on {endpoint}; services: {', '.join(s.name for s in specs)}; "
-          f"{n_frames} frames of '{args.scenario}' ({n_frames / scene.fps:.0f} s at {scene.fps:g} fps)", flush=True)
+    print(
+        f"bridgecam demo: router on {endpoint}; services: {', '.join(s.name for s in specs)}; "
+        f"{n_frames} frames of '{args.scenario}' ({n_frames / scene.fps:.0f} s at {scene.fps:g} fps)",
+        flush=True,
+    )
 
     seen: set[int] = set()
     events: list[messages.Event] = []
@@ -157,27 +168,38 @@ def report(out: Path, scene: object, site: object, n_frames: int, elapsed_s: flo
             truth_cache[seq] = scene.truth(seq).displacement_mm  # type: ignore[attr-defined]
         tr = truth_cache[seq][rows["target_id"][k]]
         per.setdefault((rows["target_id"][k], rows["method"][k]), []).append(
-            (rows["raw_dx_mm"][k] - tr[0], rows["raw_dy_mm"][k] - tr[1], rows["dx_mm"][k] - tr[0], rows["dy_mm"][k] - tr[1])
+            (
+                rows["raw_dx_mm"][k] - tr[0],
+                rows["raw_dy_mm"][k] - tr[1],
+                rows["dx_mm"][k] - tr[0],
+                rows["dy_mm"][k] - tr[1],
+            )
         )
     seqs = set(int(s) for s in rows["seq"])
     n_dup = table.num_rows - len(set(zip(rows["seq"], rows["target_id"], rows["unit_id"], rows["method"])))
     print()
-    print(f"bridgecam demo — {scene.name}: {len(seqs)} of {n_frames} frames processed, "  # type: ignore[attr-defined]
-          f"{n_frames - len(seqs)} lost, {n_dup} duplicate rows, in {elapsed_s:.0f} s")
+    print(
+        f"bridgecam demo — {scene.name}: {len(seqs)} of {n_frames} frames processed, "  # type: ignore[attr-defined]
+        f"{n_frames - len(seqs)} lost, {n_dup} duplicate rows, in {elapsed_s:.0f} s"
+    )
     print("RMSE against exact truth, mm (x / y); 'before' = Eq. 2 without compensation")
     print(f"{'target':8} {'role':10} {'before':>17} {'after: paper':>17} {'after: full pose':>17}")
     for t in site.targets:  # type: ignore[attr-defined]
-        def rm(method: str, i: int, j: int) -> str:
-            v = np.array(per.get((t.id, method), []), dtype=float)
+
+        def rm(method: str, i: int, j: int, tid: str = t.id) -> str:
+            v = np.array(per.get((tid, method), []), dtype=float)
             if v.size == 0:
                 return "—"
             a, b = v[:, i], v[:, j]
             return f"{np.sqrt(np.nanmean(a * a)):7.3f} / {np.sqrt(np.nanmean(b * b)):6.3f}"
+
         print(f"{t.id:8} {t.role.value:10} {rm('none', 0, 1):>17} {rm('paper', 2, 3):>17} {rm('full_pose', 2, 3):>17}")
     kinds: dict[str, int] = {}
     for e in events:
         kinds[e.kind] = kinds.get(e.kind, 0) + 1
     print("events:", ", ".join(f"{k} x{v}" for k, v in sorted(kinds.items())) or "none")
     print(f"Parquet: {out / 'store'}   rerun recording: {out / 'bridgecam.rrd'}   logs: {out / 'logs'}")
-    print(f"query:  duckdb -c \"select target_id, method, avg(dx_mm) from read_parquet('{out}/store/"
-          f"stream=displacements/**/*.parquet', hive_partitioning=true) group by all\"")
+    print(
+        f"query:  duckdb -c \"select target_id, method, avg(dx_mm) from read_parquet('{out}/store/"
+        f"stream=displacements/**/*.parquet', hive_partitioning=true) group by all\""
+    )

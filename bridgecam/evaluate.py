@@ -50,7 +50,7 @@ class EvalResult:
         """
         xs: list[float] = []
         ys: list[float] = []
-        for (tid, m), e in self.errors.items():
+        for (_tid, m), e in self.errors.items():
             if m != method:
                 continue
             keep = [k for k, q in enumerate(e.seq) if q not in skip_seqs] if skip_seqs else range(len(e.seq))

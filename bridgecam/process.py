@@ -24,8 +24,7 @@ from bridgecam.pipeline import MeasurementPipeline
 from bridgecam.schemas import messages
 from bridgecam.schemas.site import SiteConfig, SiteConfigError, load_site
 from bridgecam.services.capture.sources import BadFrame, Frame, SourceError, folder_frames, video_frames
-from bridgecam.services.detect.frameview import FullFrame
-from bridgecam.services.detect.frameview import FrameShapeError
+from bridgecam.services.detect.frameview import FrameShapeError, FullFrame
 
 log = logging.getLogger("bridgecam.process")
 
@@ -109,8 +108,13 @@ def process(
             log.warning("frame %d rejected: %s", item.seq, item.reason)
             writers["events"].add(
                 messages.events_table(
-                    [("bad_frame", item.name or str(item.seq), item.reason)], bridge, camera, t_ns=item.t_capture_ns,
-                    seq=item.seq, service="process", severity="warning",
+                    [("bad_frame", item.name or str(item.seq), item.reason)],
+                    bridge,
+                    camera,
+                    t_ns=item.t_capture_ns,
+                    seq=item.seq,
+                    service="process",
+                    severity="warning",
                 )
             )
             continue
@@ -121,8 +125,13 @@ def process(
             log.warning("frame %d rejected: %s", item.seq, exc)
             writers["events"].add(
                 messages.events_table(
-                    [("bad_frame", item.name or str(item.seq), str(exc))], bridge, camera, t_ns=item.t_capture_ns,
-                    seq=item.seq, service="process", severity="warning",
+                    [("bad_frame", item.name or str(item.seq), str(exc))],
+                    bridge,
+                    camera,
+                    t_ns=item.t_capture_ns,
+                    seq=item.seq,
+                    service="process",
+                    severity="warning",
                 )
             )
             continue
@@ -132,8 +141,9 @@ def process(
         writers["motion"].add(messages.motion_table(result.motion, bridge, camera))
         if result.events:
             writers["events"].add(
-                messages.events_table(result.events, bridge, camera, t_ns=result.t_capture_ns, seq=result.seq,
-                                      service="process")
+                messages.events_table(
+                    result.events, bridge, camera, t_ns=result.t_capture_ns, seq=result.seq, service="process"
+                )
             )
         if progress_every and n % progress_every == 0:
             rate = n / max(time.monotonic() - t0, 1e-9)

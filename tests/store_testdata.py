@@ -149,7 +149,7 @@ def run_doc_example(name: str, replacements: dict[str, str]) -> object:
     for old, new in replacements.items():
         code = code.replace(old, new)
     scope: dict[str, object] = {}
-    exec(compile(code, f"docs/storage.md:{name}", "exec"), scope)  # noqa: S102 - our own documentation
+    exec(compile(code, f"docs/storage.md:{name}", "exec"), scope)
     return scope["result"]
 
 

@@ -45,7 +45,19 @@ def test_invalid_site_config_gives_a_clear_message_and_a_nonzero_exit(command: s
 def test_process_reports_a_missing_source_folder_clearly(tmp_path: Path) -> None:
     site = Path(__file__).parent.parent / "examples" / "site-folder.toml"
     p = subprocess.run(
-        [sys.executable, "-m", "bridgecam.cli", "process", str(site), "--source", str(tmp_path / "nope"), "--out",
-         str(tmp_path / "o")], capture_output=True, text=True, timeout=60,
+        [
+            sys.executable,
+            "-m",
+            "bridgecam.cli",
+            "process",
+            str(site),
+            "--source",
+            str(tmp_path / "nope"),
+            "--out",
+            str(tmp_path / "o"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
     )
     assert p.returncode == 2 and "does not exist" in p.stderr and "Traceback" not in p.stderr

@@ -196,7 +196,7 @@ def _rejected(payload: bytes | bytearray | memoryview) -> MessageError:
         codec.decode(payload)
     except MessageError as exc:
         return exc
-    except Exception as exc:  # noqa: BLE001 - the test fails on any other exception type
+    except Exception as exc:
         pytest.fail(f"decode raised {type(exc).__name__}: {exc}, not MessageError")
     pytest.fail("decode accepted an invalid payload")
 

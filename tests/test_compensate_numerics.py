@@ -62,7 +62,9 @@ def test_rotation_helpers_agree_with_scipy(angle_rad) -> None:
     w = axis / np.linalg.norm(axis) * angle_rad
     R = fullpose.rotation_from_rotvec(w)
     np.testing.assert_allclose(R, Rotation.from_rotvec(w).as_matrix(), rtol=0, atol=1e-15)
-    np.testing.assert_allclose(fullpose.rotvec_from_rotation(R), Rotation.from_matrix(R).as_rotvec(), rtol=0, atol=1e-14)
+    np.testing.assert_allclose(
+        fullpose.rotvec_from_rotation(R), Rotation.from_matrix(R).as_rotvec(), rtol=0, atol=1e-14
+    )
     np.testing.assert_allclose(fullpose.rotvec_from_rotation(R), w, rtol=0, atol=1e-12)
 
 

@@ -19,8 +19,9 @@ SHAPE = (200, 300)
 
 
 def _scene(centre, square_px=80.0, *, angle_deg=0.0, skew_deg=0.0, black=30.0, white=220.0, blur=1.0):
-    return board_facing(centre, square_px, angle_deg=angle_deg, skew_deg=skew_deg, black_dn=black, white_dn=white,
-                        blur_sigma_px=blur)
+    return board_facing(
+        centre, square_px, angle_deg=angle_deg, skew_deg=skew_deg, black_dn=black, white_dn=white, blur_sigma_px=blur
+    )
 
 
 def _noisy(board, noise_dn, rng, quantize=True):

@@ -28,7 +28,9 @@ ENV = {**os.environ, "CI": "1", "BRIDGECAM_LOG": "INFO"}
 def _bc(*args: str, timeout: float = 180, check: bool = True) -> subprocess.CompletedProcess[str]:
     p = subprocess.run([PY, "-m", "bridgecam.cli", *args], capture_output=True, text=True, timeout=timeout, env=ENV)
     if check and p.returncode != 0:
-        raise AssertionError(f"bridgecam {' '.join(args)} exited {p.returncode}\n{p.stdout[-3000:]}\n{p.stderr[-3000:]}")
+        raise AssertionError(
+            f"bridgecam {' '.join(args)} exited {p.returncode}\n{p.stdout[-3000:]}\n{p.stderr[-3000:]}"
+        )
     return p
 
 
@@ -54,8 +56,18 @@ def recorded(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def _run_site(site: Path, work: Path, *extra: str) -> Path:
     port = free_port()
     _bc(
-        "run", str(site), "--router", f"tcp/127.0.0.1:{port}", "--exit-when-done", "--root", str(work / "store"),
-        "--sink", f"rrd:{work / 'view.rrd'}", "--logs", str(work / "logs"), *extra,
+        "run",
+        str(site),
+        "--router",
+        f"tcp/127.0.0.1:{port}",
+        "--exit-when-done",
+        "--root",
+        str(work / "store"),
+        "--sink",
+        f"rrd:{work / 'view.rrd'}",
+        "--logs",
+        str(work / "logs"),
+        *extra,
     )
     return work / "store"
 
@@ -107,7 +119,7 @@ def test_pier_and_central_routers_linked_carry_regions_of_interest_to_the_centra
     procs: dict[str, subprocess.Popen[bytes]] = {}
 
     def start(name: str, *args: str) -> None:
-        f = open(logs / f"{name}.log", "wb")  # noqa: SIM115
+        f = open(logs / f"{name}.log", "wb")
         procs[name] = subprocess.Popen([PY, "-m", "bridgecam.cli", *args], stdout=f, stderr=subprocess.STDOUT, env=ENV)
 
     try:
@@ -123,8 +135,23 @@ def test_pier_and_central_routers_linked_carry_regions_of_interest_to_the_centra
         assert procs["capture"].wait(timeout=120) == 0
         time.sleep(3.0)
         # the store's history queryable answers over Zenoh (through the central router)
-        q = _bc("query", "--bridge", "sim", "--stream", "displacements", "--target", "T3", "--format", "csv",
-                "--output", str(tmp_path / "h.csv"), "--connect", f"tcp/127.0.0.1:{central}", "--timeout-s", "20")
+        q = _bc(
+            "query",
+            "--bridge",
+            "sim",
+            "--stream",
+            "displacements",
+            "--target",
+            "T3",
+            "--format",
+            "csv",
+            "--output",
+            str(tmp_path / "h.csv"),
+            "--connect",
+            f"tcp/127.0.0.1:{central}",
+            "--timeout-s",
+            "20",
+        )
         hist = pl.read_csv(tmp_path / "h.csv")
         assert set(hist["target_id"].to_list()) == {"T3"} and hist.height == 8 * 2, q.stderr
     finally:
@@ -148,18 +175,36 @@ def test_a_crashed_service_is_restarted_and_the_restart_is_stored_as_an_event(re
     port = free_port()
     logs = tmp_path / "logs"
     proc = subprocess.Popen(
-        [PY, "-m", "bridgecam.cli", "run", str(recorded / "site.toml"), "--router", f"tcp/127.0.0.1:{port}",
-         "--root", str(tmp_path / "store"), "--sink", f"rrd:{tmp_path / 'v.rrd'}", "--logs", str(logs), "--pace",
-         "realtime", "--no-view"],
-        env=ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+        [
+            PY,
+            "-m",
+            "bridgecam.cli",
+            "run",
+            str(recorded / "site.toml"),
+            "--router",
+            f"tcp/127.0.0.1:{port}",
+            "--root",
+            str(tmp_path / "store"),
+            "--sink",
+            f"rrd:{tmp_path / 'v.rrd'}",
+            "--logs",
+            str(logs),
+            "--pace",
+            "realtime",
+            "--no-view",
+        ],
+        env=ENV,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
     )
     try:
         deadline = time.monotonic() + 60
         pid = None
         while time.monotonic() < deadline and pid is None:
             time.sleep(0.5)
-            out = subprocess.run(["pgrep", "-f", f"bridgecam.cli compensate {recorded / 'site.toml'}"],
-                                 capture_output=True, text=True)
+            out = subprocess.run(
+                ["pgrep", "-f", f"bridgecam.cli compensate {recorded / 'site.toml'}"], capture_output=True, text=True
+            )
             pids = [int(x) for x in out.stdout.split()]
             pid = pids[0] if pids else None
         assert pid is not None, "compensate never started"

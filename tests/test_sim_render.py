@@ -71,6 +71,7 @@ def test_independent_xcorner_fit_recovers_analytic_corner_to_a_thousandth_px(sig
         data = img[cy - R : cy + R + 1, cx - R : cx + R + 1]
         a0, b0 = (25.0, 200.0) if k == 0 else (225.0, -200.0)
         p0 = np.array([cx + 0.3, cy - 0.4, np.deg2rad(9.0), sigma * 1.2, a0, b0])
+
         def resid(p: np.ndarray) -> np.ndarray:
             return (_xcorner_model(p, xs, ys) - data).ravel()
 

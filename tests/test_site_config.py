@@ -12,7 +12,13 @@ EXAMPLE = Path(__file__).parent.parent / "examples" / "site-folder.toml"
 def _base() -> dict:
     return {
         "bridge": "b1",
-        "camera": {"focal_length_mm": 135, "pixel_pitch_um": 3.45, "width_px": 4096, "height_px": 2160, "tilt_deg": 5.1},
+        "camera": {
+            "focal_length_mm": 135,
+            "pixel_pitch_um": 3.45,
+            "width_px": 4096,
+            "height_px": 2160,
+            "tilt_deg": 5.1,
+        },
         "targets": [
             {"id": "A", "role": "reference", "distance_m": 50},
             {"id": "M", "role": "measuring"},

@@ -47,7 +47,7 @@ def endpoint() -> Iterator[str]:
     try:
         server = moto_server.ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
         server.start()
-    except Exception as exc:  # noqa: BLE001 - any failure to start means: no server to test against
+    except Exception as exc:
         pytest.skip(f"moto S3 server could not start: {exc}")
     host, port = server.get_host_and_port()
     url = f"http://{host}:{port}"

@@ -131,14 +131,14 @@ def decode(payload: bytes | bytearray | memoryview, expected: str | Collection[s
         return _decode_stream(buf, expected)
     except MessageError:
         raise
-    except Exception as exc:  # noqa: BLE001 - pyarrow raises ArrowInvalid, OSError, UnicodeDecodeError, ...
+    except Exception as exc:
         raise MessageError("corrupt", f"unreadable stream: {type(exc).__name__}: {exc}") from None
 
 
 def _decode_stream(buf: pa.Buffer, expected: str | Collection[str] | None) -> Decoded:
     try:
         reader = pa.ipc.open_stream(buf)
-    except Exception as exc:  # noqa: BLE001
+    except Exception as exc:
         raise MessageError("corrupt", f"unreadable schema message: {exc}") from None
     name, version = _identify(reader.schema)
     if expected is not None:
@@ -149,19 +149,19 @@ def _decode_stream(buf: pa.Buffer, expected: str | Collection[str] | None) -> De
         batch = reader.read_next_batch()
     except StopIteration:
         raise MessageError("empty", f"{name} stream has no record batch") from None
-    except Exception as exc:  # noqa: BLE001
+    except Exception as exc:
         raise MessageError("corrupt", f"unreadable {name} record batch: {exc}") from None
     try:
         reader.read_next_batch()
     except StopIteration:
         pass
-    except Exception as exc:  # noqa: BLE001
+    except Exception as exc:
         raise MessageError("corrupt", f"{name} stream has trailing garbage: {exc}") from None
     else:
         raise MessageError("bad_content", f"{name} stream has more than one record batch")
     try:
         batch.validate(full=True)
-    except Exception as exc:  # noqa: BLE001
+    except Exception as exc:
         raise MessageError("corrupt", f"invalid {name} batch: {exc}") from None
     for field, column in zip(batch.schema, batch.columns, strict=True):
         if column.null_count:

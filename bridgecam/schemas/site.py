@@ -150,7 +150,9 @@ class SourceConfig(_Strict):
     scenario: str = Field(default="bridge-model", description="synthetic scenario name (bridgecam sim --list)")
     path: str | None = Field(default=None, description="folder, video file, device index, URL or GStreamer pipeline")
     duration_s: float | None = Field(default=None, gt=0, description="stop after this long (frames = duration * fps)")
-    pace: Literal["realtime", "fast"] = Field(default="realtime", description="realtime: at camera.fps; fast: as fast as possible")
+    pace: Literal["realtime", "fast"] = Field(
+        default="realtime", description="realtime: at camera.fps; fast: as fast as possible"
+    )
 
     @model_validator(mode="after")
     def _path(self) -> SourceConfig:
@@ -160,10 +162,14 @@ class SourceConfig(_Strict):
 
 
 class DetectConfig(_Strict):
-    half_window_px: int | None = Field(default=None, ge=4, le=64, description="corner-fit window half-size; auto when unset")
+    half_window_px: int | None = Field(
+        default=None, ge=4, le=64, description="corner-fit window half-size; auto when unset"
+    )
     search_margin_px: int = Field(default=80, ge=8, description="jump-search margin around the prediction")
     roi_margin_px: int = Field(
-        default=64, ge=4, le=2000,
+        default=64,
+        ge=4,
+        le=2000,
         description="ROI mode: margin around a tracked target's corner-fit windows in the regions capture sends",
     )
     min_contrast_dn: float = Field(default=15.0, gt=0, description="doubtful below this black-white contrast")
@@ -172,8 +178,12 @@ class DetectConfig(_Strict):
 
 class CompensationConfig(_Strict):
     method: CompensationMethod = Field(default=CompensationMethod.full_pose, description="primary method")
-    also_compute: list[CompensationMethod] = Field(default_factory=list, description="extra methods recorded side by side")
-    degenerate_ratio: float = Field(default=0.02, gt=0, lt=1, description="|s_B g_B - s_A g_A| / mean below this is degenerate")
+    also_compute: list[CompensationMethod] = Field(
+        default_factory=list, description="extra methods recorded side by side"
+    )
+    degenerate_ratio: float = Field(
+        default=0.02, gt=0, lt=1, description="|s_B g_B - s_A g_A| / mean below this is degenerate"
+    )
     tilt_check_tolerance_deg: float = Field(default=0.5, gt=0, description="warn when the estimated tilt differs more")
     out_of_plane: bool = Field(
         default=False,
@@ -232,7 +242,9 @@ class SiteConfig(_Strict):
             if t.approx_xy_px is not None:
                 x, y = t.approx_xy_px
                 if not (0 <= x < w and 0 <= y < h) or not (math.isfinite(x) and math.isfinite(y)):
-                    raise ValueError(f"targets[{k}] ({t.id}).approx_xy_px: {t.approx_xy_px} is outside the {w}x{h} image")
+                    raise ValueError(
+                        f"targets[{k}] ({t.id}).approx_xy_px: {t.approx_xy_px} is outside the {w}x{h} image"
+                    )
             if t.search_region_px is not None:
                 x0, y0, sw, sh = t.search_region_px
                 if x0 + sw > w or y0 + sh > h:
@@ -301,7 +313,11 @@ def _toml_value(v: object) -> str:
 
 def _to_toml(d: dict[str, object]) -> str:
     out: list[str] = []
-    scalars = {k: v for k, v in d.items() if not isinstance(v, (dict, list)) or (isinstance(v, list) and v and not isinstance(v[0], dict))}
+    scalars = {
+        k: v
+        for k, v in d.items()
+        if not isinstance(v, (dict, list)) or (isinstance(v, list) and v and not isinstance(v[0], dict))
+    }
     for k, v in scalars.items():
         out.append(f"{k} = {_toml_value(v)}")
     for k, v in d.items():

@@ -72,7 +72,15 @@ def render() -> str:
         "and Parquet partition values).",
     ]
     for title, model, blurb in SECTIONS:
-        out += ["", f"## `{title}`", "", blurb, "", "| field | type | default | constraints | meaning |", "|---|---|---|---|---|"]
+        out += [
+            "",
+            f"## `{title}`",
+            "",
+            blurb,
+            "",
+            "| field | type | default | constraints | meaning |",
+            "|---|---|---|---|---|",
+        ]
         for name, f in model.model_fields.items():
             if name.startswith("_"):
                 continue

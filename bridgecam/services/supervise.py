@@ -52,7 +52,7 @@ class Supervisor:
     def _spawn(self, spec: ServiceSpec) -> subprocess.Popen[bytes]:
         env = dict(os.environ)
         env.update(self.env)
-        out = open(spec.log_path, "ab") if spec.log_path else None  # noqa: SIM115 - kept open for the child's life
+        out = open(spec.log_path, "ab") if spec.log_path else None
         proc = subprocess.Popen(spec.argv, env=env, stdout=out or None, stderr=subprocess.STDOUT if out else None)
         return proc
 

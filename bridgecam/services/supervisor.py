@@ -31,9 +31,13 @@ def free_port() -> int:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_service_arguments(p)
-    p.add_argument("--router", default=None, metavar="ENDPOINT",
-                   help="also start a router listening here and connect everything to it "
-                   "(default when --connect is not given: tcp/127.0.0.1:7447)")
+    p.add_argument(
+        "--router",
+        default=None,
+        metavar="ENDPOINT",
+        help="also start a router listening here and connect everything to it "
+        "(default when --connect is not given: tcp/127.0.0.1:7447)",
+    )
     p.add_argument("--roi", action="store_true", help="capture publishes regions of interest instead of full frames")
     p.add_argument("--sink", default="rrd:data/bridgecam.rrd", help="view sink (see bridgecam view --help)")
     p.add_argument("--root", default="data/store", help="store root (local path or s3://bucket/prefix)")
@@ -42,12 +46,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pace", choices=["realtime", "fast"], default=None)
     p.add_argument("--no-view", action="store_true", help="do not start the view service")
     p.add_argument("--logs", default="data/logs", help="folder for each service's log file")
-    p.add_argument("--exit-when-done", action="store_true",
-                   help="stop everything once the source is finished and the pipeline has drained")
+    p.add_argument(
+        "--exit-when-done",
+        action="store_true",
+        help="stop everything once the source is finished and the pipeline has drained",
+    )
 
 
 def service_specs(
-    site_path: str, endpoint: str, args: argparse.Namespace, logs: Path | None, extra: dict[str, list[str]] | None = None
+    site_path: str,
+    endpoint: str,
+    args: argparse.Namespace,
+    logs: Path | None,
+    extra: dict[str, list[str]] | None = None,
 ) -> list[ServiceSpec]:
     """Command lines of the pipeline's services (shared by ``run`` and ``demo``)."""
     common = ["--connect", endpoint]
@@ -57,7 +68,8 @@ def service_specs(
         "view": ["--sink", args.sink],
         "compensate": [],
         "detect": [],
-        "capture": (["--roi"] if args.roi else []) + (["--frames", str(args.frames)] if args.frames else [])
+        "capture": (["--roi"] if args.roi else [])
+        + (["--frames", str(args.frames)] if args.frames else [])
         + (["--pace", args.pace] if args.pace else []),
     }
     order = {"capture": 0, "detect": 1, "compensate": 2, "store": 3, "view": 4}
@@ -85,8 +97,9 @@ def run(args: argparse.Namespace) -> int:
     logs.mkdir(parents=True, exist_ok=True)
     router_proc = None
     if args.router:
-        router_proc = Supervisor([ServiceSpec("router", bridgecam_argv("router", "--listen", args.router),
-                                              log_path=logs / "router.log")])
+        router_proc = Supervisor(
+            [ServiceSpec("router", bridgecam_argv("router", "--listen", args.router), log_path=logs / "router.log")]
+        )
         router_proc.start()
         endpoint = args.router.replace("[::]", "127.0.0.1").replace("0.0.0.0", "127.0.0.1")
         args.connect = [endpoint]
@@ -102,8 +115,12 @@ def run(args: argparse.Namespace) -> int:
 def supervise(site: SiteConfig, args: argparse.Namespace, endpoint: str, logs: Path, router: Supervisor | None) -> int:
     specs = service_specs(args.site, endpoint, args, logs)
     with make_service("supervisor", site, args) as svc:
-        sup = Supervisor(specs, on_event=lambda k, s, m: svc.event(k, s, m, severity="warning" if "restart" in k
-                                                                   or "fail" in k else "info"))
+        sup = Supervisor(
+            specs,
+            on_event=lambda k, s, m: svc.event(
+                k, s, m, severity="warning" if "restart" in k or "fail" in k else "info"
+            ),
+        )
         sup.start()
         state = {"done_at": None}
 

@@ -74,8 +74,23 @@ def truth_table(scene: Scene, idx: Sequence[int]) -> pa.Table:
             c = tr.corners_xy_px[t.id]
             d = tr.displacement_mm[t.id]
             h = tr.haze_px[t.id]
-            row = [i, tr.t_ns, t.id, t.role, c[0, 0], c[0, 1], c[1, 0], c[1, 1], d[0], d[1], d[2],
-                   *tr.cam_rotvec_rad, *tr.cam_translation_m, h[0], h[1]]
+            row = [
+                i,
+                tr.t_ns,
+                t.id,
+                t.role,
+                c[0, 0],
+                c[0, 1],
+                c[1, 0],
+                c[1, 1],
+                d[0],
+                d[1],
+                d[2],
+                *tr.cam_rotvec_rad,
+                *tr.cam_translation_m,
+                h[0],
+                h[1],
+            ]
             for name, v in zip(cols, row):
                 cols[name].append(v.item() if isinstance(v, np.generic) else v)
     return pa.table(cols, schema=TRUTH_SCHEMA)
@@ -128,7 +143,7 @@ def run(args: argparse.Namespace) -> int:
     if args.list:
         for n, f in SCENARIOS.items():
             doc = (f.__doc__ or "").strip().splitlines()
-            print(f"{n:22s} {doc[0] if doc else ''}")  # noqa: T201 - CLI output
+            print(f"{n:22s} {doc[0] if doc else ''}")
         return 0
     if not args.scenario or not args.outdir:
         raise SystemExit("bridgecam sim: SCENARIO and OUTDIR are required (or --list)")

@@ -437,8 +437,15 @@ def both_sides(*, n_frames: int = 1800, **kw: Any) -> Scene:
 def conventional(*, n_frames: int = 900, f_number: float = 8.0, **kw: Any) -> Scene:
     """Untilted camera focused at target 1 (outdoor-50-80 geometry): blur grows with depth (why the tilt matters)."""
     return outdoor(
-        50, 80, n_frames=n_frames, tilt_deg=0.0, scheimpflug=False, focus_m=50.0, f_number=f_number,
-        name="conventional", **kw
+        50,
+        80,
+        n_frames=n_frames,
+        tilt_deg=0.0,
+        scheimpflug=False,
+        focus_m=50.0,
+        f_number=f_number,
+        name="conventional",
+        **kw,
     )
 
 

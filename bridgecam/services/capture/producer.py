@@ -116,7 +116,8 @@ class Producer:
             self.bad += 1
             h, w = item.image.shape[:2]
             return Captured(
-                item.seq, item.t_capture_ns,
+                item.seq,
+                item.t_capture_ns,
                 bad=f"frame is {w}x{h}, the site's camera is {self.shape_hw[1]}x{self.shape_hw[0]}",
             )
         self.frames += 1

@@ -71,7 +71,8 @@ def run(args: argparse.Namespace) -> int:
             cap = producer.next(list(requested.values()) if args.roi else None)
             if cap is None:
                 svc.event(
-                    "source_finished", source_id,
+                    "source_finished",
+                    source_id,
                     f"{producer.frames} frames published, {producer.bad} unreadable",
                     seq=producer.frames + producer.bad - 1,
                 )
@@ -90,7 +91,9 @@ def run(args: argparse.Namespace) -> int:
                 bg = int(producer.scene.background_dn) if producer.scene is not None else 0
                 jpeg, scale = thumbnail_jpeg(cap, shape_hw, args.thumbnail_width, background_dn=bg)
                 thumbs_pub.put(
-                    messages.thumbnail_batch(jpeg, cap.seq, cap.t_capture_ns, source_id, shape_hw[1], shape_hw[0], scale)
+                    messages.thumbnail_batch(
+                        jpeg, cap.seq, cap.t_capture_ns, source_id, shape_hw[1], shape_hw[0], scale
+                    )
                 )
             state["n"] += 1
             return True
@@ -112,7 +115,7 @@ def _wait_for(svc: object, service: str, timeout_s: float) -> bool:
     while time.monotonic() < deadline and not svc.stopping:
         try:
             replies = list(svc.session.liveliness().get(key, timeout=1.0))
-        except Exception as exc:  # noqa: BLE001
+        except Exception as exc:
             log.debug("liveliness get: %s", exc)
             replies = []
         if any(getattr(r, "ok", None) is not None for r in replies):

@@ -17,6 +17,10 @@ def run(args: argparse.Namespace) -> int:
         print("error: the router runs in mode router")
         return 2
     return run_router(
-        args.listen, args.connect, args.zenoh_config, cfg=args.cfg, multicast_scouting=args.multicast_scouting,
+        args.listen,
+        args.connect,
+        args.zenoh_config,
+        cfg=args.cfg,
+        multicast_scouting=args.multicast_scouting,
         shm=args.shm,
     )

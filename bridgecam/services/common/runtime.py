@@ -350,7 +350,7 @@ class MessagePublisher:
             self._seq += 1
         try:
             self._pub.put(payload, attachment=stamp.to_bytes())
-        except Exception as exc:  # noqa: BLE001 - zenoh raises ZError
+        except Exception as exc:
             self._svc._publish_failed(self, exc)
             return False
         self.published += 1
@@ -375,7 +375,7 @@ class MessagePublisher:
     def undeclare(self) -> None:
         try:
             self._pub.undeclare()
-        except Exception as exc:  # noqa: BLE001
+        except Exception as exc:
             log.debug("undeclare publisher %s: %s", self.key, exc)
 
 
@@ -560,7 +560,7 @@ class Service:
             try:
                 self._session = zenoh.open(self.conf)
                 break
-            except Exception as exc:  # noqa: BLE001 - ZError when no router is reachable
+            except Exception as exc:
                 if time.monotonic() + delay > deadline or self._stop.is_set():
                     raise ServiceError(f"{self.source}: cannot open zenoh session: {exc}") from None
                 log.warning("%s: cannot open zenoh session (%s); retrying in %.1f s", self.source, exc, delay)
@@ -591,7 +591,7 @@ class Service:
         if self._token is not None:
             try:
                 self._token.undeclare()
-            except Exception as exc:  # noqa: BLE001
+            except Exception as exc:
                 log.debug("undeclare token: %s", exc)
         if self._session is not None:
             # ends the blocking recv() of the receive threads ("channel is empty and closed")
@@ -800,7 +800,7 @@ class Service:
         except MessageError as exc:
             self._failed(sub, item, "rejected", exc.kind, str(exc), exc_info=False)
             return
-        except Exception as exc:  # noqa: BLE001 - counted; the circuit breaker stops a broken service
+        except Exception as exc:
             self._failed(sub, item, "errors", "handler_error", f"{type(exc).__name__}: {exc}", exc_info=True)
             return
         with self.stats.lock:
@@ -836,7 +836,7 @@ class Service:
         while True:
             try:
                 sample = sub.zsub.recv()
-            except Exception:  # noqa: BLE001 - ZError "channel is empty and closed" at session close
+            except Exception:
                 return
             try:
                 self._on_sample(sub, sample)

@@ -95,7 +95,7 @@ def _split_env(value: str | None) -> list[str] | None:
 def _insert(conf: zenoh.Config, key: str, value: Any, origin: str) -> None:
     try:
         conf.insert_json5(key, json.dumps(value))
-    except Exception as exc:  # noqa: BLE001 - zenoh raises ZError
+    except Exception as exc:
         raise ZenohConfigError(f"{origin}: cannot set {key!r} to {value!r}: {exc}") from None
 
 
@@ -130,7 +130,7 @@ def zenoh_config(
     if path:
         try:
             conf = zenoh.Config.from_file(str(Path(path)))
-        except Exception as exc:  # noqa: BLE001
+        except Exception as exc:
             raise ZenohConfigError(f"zenoh config file {path!r}: {exc}") from None
     else:
         conf = zenoh.Config()
@@ -165,7 +165,7 @@ def zenoh_config(
         key, value = parse_cfg_item(item)
         try:
             conf.insert_json5(key, value)
-        except Exception as exc:  # noqa: BLE001
+        except Exception as exc:
             raise ZenohConfigError(f"--cfg {item!r}: {exc}") from None
     log.debug("zenoh config: mode=%s connect=%s listen=%s", mode, connect, listen)
     return conf

@@ -42,19 +42,33 @@ class AlarmState:
                 mag = max(abs(d.dx_mm), abs(d.dy_mm))
                 if not st.abs_on and mag > a.max_abs_mm:
                     st.abs_on = True
-                    out.append(("alarm_displacement", "alarm", d.target_id,
-                                f"|d| = {mag:.3f} mm exceeds {a.max_abs_mm:g} mm (dx {d.dx_mm:.3f}, dy {d.dy_mm:.3f})"))
+                    out.append(
+                        (
+                            "alarm_displacement",
+                            "alarm",
+                            d.target_id,
+                            f"|d| = {mag:.3f} mm exceeds {a.max_abs_mm:g} mm (dx {d.dx_mm:.3f}, dy {d.dy_mm:.3f})",
+                        )
+                    )
                 elif st.abs_on and mag < a.max_abs_mm * self.hysteresis:
                     st.abs_on = False
-                    out.append(("alarm_cleared", "info", d.target_id, f"|d| = {mag:.3f} mm back below {a.max_abs_mm:g} mm"))
+                    out.append(
+                        ("alarm_cleared", "info", d.target_id, f"|d| = {mag:.3f} mm back below {a.max_abs_mm:g} mm")
+                    )
             if a.max_rate_mm_per_s is not None and st.last is not None:
                 dt = (d.t_capture_ns - st.last[0]) * 1e-9
                 if dt > 0:
                     rate = max(abs(d.dx_mm - st.last[1]), abs(d.dy_mm - st.last[2])) / dt
                     if not st.rate_on and rate > a.max_rate_mm_per_s:
                         st.rate_on = True
-                        out.append(("alarm_rate", "alarm", d.target_id,
-                                    f"rate {rate:.2f} mm/s exceeds {a.max_rate_mm_per_s:g} mm/s"))
+                        out.append(
+                            (
+                                "alarm_rate",
+                                "alarm",
+                                d.target_id,
+                                f"rate {rate:.2f} mm/s exceeds {a.max_rate_mm_per_s:g} mm/s",
+                            )
+                        )
                     elif st.rate_on and rate < a.max_rate_mm_per_s * self.hysteresis:
                         st.rate_on = False
                         out.append(("alarm_cleared", "info", d.target_id, f"rate {rate:.2f} mm/s back below limit"))

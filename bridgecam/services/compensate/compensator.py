@@ -26,11 +26,10 @@ jitter completely. Above ``haze_threshold_mm`` the unit's records carry ``HAZE``
 
 from __future__ import annotations
 
-from typing import Any
-
 import logging
 from collections import deque
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -540,7 +539,15 @@ class Compensator:
 
     # ------------------------------------------------------------------ helpers
     def _smoothed_out_of_plane(
-        self, st: _UnitState, obs: FrameObservations, idx: NDArray[np.intp], d: F64, cov: F64, est: Any, c: F64, sig: F64
+        self,
+        st: _UnitState,
+        obs: FrameObservations,
+        idx: NDArray[np.intp],
+        d: F64,
+        cov: F64,
+        est: Any,
+        c: F64,
+        sig: F64,
     ) -> tuple[F64, F64]:
         """Replace the per-frame d_z by its causal local-linear fit over ``out_of_plane_window_s``; re-solve d_x, d_y."""
         t_s = obs.t_capture_ns * 1e-9
@@ -560,8 +567,16 @@ class Compensator:
         dz_s[~ok] = d[~ok, 2]
         var_s[~ok] = cov[~ok, 2, 2]
         return fullpose.solve_target_displacement(
-            self.camera, est.R_cam_from_world, est.t_cam_m, st.points_m[idx], c[idx], sig[idx], est.cov,
-            True, dz_fixed_m=dz_s, dz_var_m2=var_s,
+            self.camera,
+            est.R_cam_from_world,
+            est.t_cam_m,
+            st.points_m[idx],
+            c[idx],
+            sig[idx],
+            est.cov,
+            True,
+            dz_fixed_m=dz_s,
+            dz_var_m2=var_s,
         )
 
     def _haze(self, st: _UnitState, c: F64, valid: NDArray[np.bool_], primary_mm: F64, events: list[Event]) -> None:

@@ -408,7 +408,9 @@ def solve_target_displacement(
         if dz_var_m2 is not None:
             jz = jd[:, :, 2] * w
             sens = -(Ninv @ (AwT @ jz[:, :, None]))[:, :, 0]  # d(d_xy)/d(d_z)
-            cov[:, :2, :2] += sens[:, :, None] * sens[:, None, :] * np.asarray(dz_var_m2, dtype=np.float64)[:, None, None]
+            cov[:, :2, :2] += (
+                sens[:, :, None] * sens[:, None, :] * np.asarray(dz_var_m2, dtype=np.float64)[:, None, None]
+            )
             cov[:, 2, 2] = dz_var_m2
         return d, cov
     if not out_of_plane:

@@ -49,7 +49,9 @@ def run(args: argparse.Namespace) -> int:
         def on_frame(msg: Message) -> None:
             info = messages.frame_info(msg.batch)
             if (info.height, info.width) != shape_hw:
-                raise FrameError(f"frame {info.seq} is {info.width}x{info.height}, site camera is {shape_hw[1]}x{shape_hw[0]}")
+                raise FrameError(
+                    f"frame {info.seq} is {info.width}x{info.height}, site camera is {shape_hw[1]}x{shape_hw[0]}"
+                )
             handle(FullFrame(messages.image_from_frame(msg.batch)), info.seq, info.t_capture_ns)
 
         def on_rois(msg: Message) -> None:

@@ -158,8 +158,11 @@ class Tracker:
             dseq = max(1, seq - (tr.last_seq if tr.last_seq is not None else seq - 1))
             pred = tr.corners + tr.velocity * dseq
             R = self._half_window(tr.ref_spacing_px)
-            if np.any(pred[:, 0] < R) or np.any(pred[:, 0] > W - 1 - R) or np.any(pred[:, 1] < R) or np.any(
-                pred[:, 1] > H - 1 - R
+            if (
+                np.any(pred[:, 0] < R)
+                or np.any(pred[:, 0] > W - 1 - R)
+                or np.any(pred[:, 1] < R)
+                or np.any(pred[:, 1] > H - 1 - R)
             ):
                 self._set_out_of_image(tr, pred, obs)
                 continue

@@ -623,7 +623,6 @@ def fit_xcorners(
     if img.ndim != 2:
         raise ValueError(f"fit_xcorners: image must be 2-D, got shape {img.shape}")
     guesses = np.asarray(guesses_xy_px, dtype=np.float64).reshape(-1, 2)
-    n = guesses.shape[0]
     R = int(half_window_px)
     if R < 3:
         raise ValueError(f"fit_xcorners: half_window_px must be >= 3, got {half_window_px}")

@@ -20,8 +20,9 @@ from bridgecam.services.store.history import query_history
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--bridge", required=True)
     p.add_argument("--camera", default="cam0")
-    p.add_argument("--stream", default="displacements",
-                   choices=["displacements", "corners", "motion", "events", "health"])
+    p.add_argument(
+        "--stream", default="displacements", choices=["displacements", "corners", "motion", "events", "health"]
+    )
     p.add_argument("--target", default=None)
     p.add_argument("--from-ns", type=int, default=None, help="window start, capture time in ns (inclusive)")
     p.add_argument("--to-ns", type=int, default=None, help="window end (exclusive)")
@@ -62,11 +63,12 @@ def run(args: argparse.Namespace) -> int:
     try:
         if args.root:
             fs, root = filesystem_for(args.root)
-            table = query_history(root, fs, args.stream, args.bridge, args.camera, args.target, args.from_ns,
-                                  args.to_ns, limit=args.limit)
+            table = query_history(
+                root, fs, args.stream, args.bridge, args.camera, args.target, args.from_ns, args.to_ns, limit=args.limit
+            )
         else:
             table = fetch_over_zenoh(args)
-    except Exception as exc:  # noqa: BLE001 - a clear message, not a traceback
+    except Exception as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     if args.format == "parquet":

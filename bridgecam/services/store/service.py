@@ -36,7 +36,9 @@ REPLY_ROWS = 50_000
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_service_arguments(p)
     p.add_argument("--root", default="data/store", help="store root: a local path or s3://bucket/prefix")
-    p.add_argument("--journal", default=None, help="local journal directory (default <root>/../journal or ./data/journal)")
+    p.add_argument(
+        "--journal", default=None, help="local journal directory (default <root>/../journal or ./data/journal)"
+    )
     p.add_argument("--commit-s", type=float, default=10.0, help="commit journal segments to Parquet this often")
     p.add_argument("--fsync", choices=["always", "interval"], default="interval", help="journal fsync policy")
     p.add_argument("--s3-endpoint", default=None, help="S3-compatible endpoint, e.g. http://127.0.0.1:9000")
@@ -114,7 +116,11 @@ def history_batches(root: str, fs: Any, bridge: str, camera: str, params: dict[s
     if stream not in STREAMS:
         raise ValueError(f"unknown stream {stream!r}; one of {', '.join(STREAMS)}")
     table = query_history(
-        root, fs, stream, bridge, camera,
+        root,
+        fs,
+        stream,
+        bridge,
+        camera,
         target_id=params.get("target") or None,
         t_from_ns=int(params["from"]) if params.get("from") else None,
         t_to_ns=int(params["to"]) if params.get("to") else None,
@@ -133,14 +139,19 @@ def run(args: argparse.Namespace) -> int:
         return EXIT_CONFIG
     try:
         fs, root = filesystem_for(
-            args.root, s3_endpoint=args.s3_endpoint, access_key=args.s3_access_key,
-            secret_key=args.s3_secret_key, region=args.s3_region,
+            args.root,
+            s3_endpoint=args.s3_endpoint,
+            access_key=args.s3_access_key,
+            secret_key=args.s3_secret_key,
+            region=args.s3_region,
         )
     except Exception as exc:  # StoreLocationError
         print(f"error: store root {args.root}: {exc}")
         return EXIT_CONFIG
-    journal_dir = Path(args.journal) if args.journal else (
-        Path(args.root).parent / "journal" if not args.root.startswith("s3://") else Path("data/journal")
+    journal_dir = (
+        Path(args.journal)
+        if args.journal
+        else (Path(args.root).parent / "journal" if not args.root.startswith("s3://") else Path("data/journal"))
     )
     store = Store(ParquetSink(root, fs), journal_dir, args.fsync)
     store.recover()
@@ -173,7 +184,7 @@ def _serve_history(svc: Service, root: str, fs: Any, bridge: str, camera: str) -
         while True:
             try:
                 query = q.recv()
-            except Exception:  # noqa: BLE001 - the session closed
+            except Exception:
                 return
             t0 = time.monotonic()
             try:
@@ -181,16 +192,24 @@ def _serve_history(svc: Service, root: str, fs: Any, bridge: str, camera: str) -
                 batches = history_batches(root, fs, bridge, camera, params)
                 for b in batches:
                     query.reply(
-                        svc.keys.query, encode(b), encoding=zenoh_encoding(messages.schema_name(b.schema) or ""),
-                        congestion_control=qos.congestion_control, priority=qos.priority, express=qos.express,
+                        svc.keys.query,
+                        encode(b),
+                        encoding=zenoh_encoding(messages.schema_name(b.schema) or ""),
+                        congestion_control=qos.congestion_control,
+                        priority=qos.priority,
+                        express=qos.express,
                     )
-                log.info("history %s: %d rows in %.0f ms", params, sum(b.num_rows for b in batches),
-                         (time.monotonic() - t0) * 1e3)
-            except Exception as exc:  # noqa: BLE001 - a bad query gets an error reply, never a crash
+                log.info(
+                    "history %s: %d rows in %.0f ms",
+                    params,
+                    sum(b.num_rows for b in batches),
+                    (time.monotonic() - t0) * 1e3,
+                )
+            except Exception as exc:
                 log.warning("history query %s failed: %s", query.selector, exc)
                 try:
                     query.reply_err(f"{type(exc).__name__}: {exc}")
-                except Exception:  # noqa: BLE001
+                except Exception:
                     pass
             finally:
                 query.drop()

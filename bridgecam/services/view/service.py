@@ -21,7 +21,8 @@ log = logging.getLogger("bridgecam.view")
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_service_arguments(p)
     p.add_argument(
-        "--sink", default="rrd:data/bridgecam.rrd",
+        "--sink",
+        default="rrd:data/bridgecam.rrd",
         help="spawn | rrd:PATH | grpc:rerun+http://HOST:PORT/proxy | web | serve (default rrd:data/bridgecam.rrd)",
     )
     p.add_argument("--web-port", type=int, default=None, help="port of the served web viewer (sink web)")
@@ -37,9 +38,16 @@ def run(args: argparse.Namespace) -> int:
     targets = [(t.id, t.role.value) for t in site.targets]
     scale = {"s": 1.0}
     rec = ViewRecorder(
-        site.bridge, site.camera.id, targets, args.sink, server_memory_limit=args.memory_limit,
-        web_port=args.web_port, grpc_port=args.grpc_port, open_browser=args.open_browser,
-        units=[u.id for u in site.units], method=site.compensation.method.value,
+        site.bridge,
+        site.camera.id,
+        targets,
+        args.sink,
+        server_memory_limit=args.memory_limit,
+        web_port=args.web_port,
+        grpc_port=args.grpc_port,
+        open_browser=args.open_browser,
+        units=[u.id for u in site.units],
+        method=site.compensation.method.value,
     )
     if rec.uri:
         log.info("rerun sink %s at %s", args.sink, rec.uri)
