@@ -250,3 +250,75 @@ def test_process_counts_and_reports_a_corrupt_frame_and_keeps_going(recorded: Pa
     assert bad.height == 2 and "corrupt or truncated" in bad["message"][0]
     disp = pl.read_parquet(tmp_path / "o" / "displacements.parquet")
     assert sorted(disp["seq"].unique().to_list()) == [0, 1, 2, 5, 6, 7]  # the others are kept, none invented
+
+
+def test_detect_service_rejects_bad_frames_counts_them_and_keeps_working(recorded: Path, tmp_path: Path) -> None:
+    import threading
+
+    import cv2
+
+    from bridgecam.schemas import messages as m
+    from bridgecam.schemas.keys import Keys
+    from bridgecam.services.common.runtime import Service
+    from bridgecam.services.common.zconfig import zenoh_config
+
+    site = load_site(recorded / "site.toml")
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    procs = []
+    for name, args in (
+        ("router", ["router", "--listen", ep]),
+        ("detect", ["detect", str(recorded / "site.toml"), "--connect", ep]),
+    ):
+        f = open(logs / f"{name}.log", "wb")
+        procs.append(subprocess.Popen([PY, "-m", "bridgecam.cli", *args], stdout=f, stderr=subprocess.STDOUT, env=ENV))
+        time.sleep(0.5)
+    events: list[m.Event] = []
+    corners: list[int] = []
+    lock = threading.Lock()
+    imgs = [cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in sorted((recorded / "frames").glob("*.png"))[:2]]
+    try:
+        with Service("tester", Keys(site.bridge, site.camera.id), zenoh_config({"connect": [ep]})) as svc:
+
+            def on_events(msg: object) -> None:
+                with lock:
+                    events.extend(m.events_from_table(msg.batch))  # type: ignore[attr-defined]
+
+            def on_corners(msg: object) -> None:
+                with lock:
+                    corners.append(m.observations_from_table(msg.batch).seq)  # type: ignore[attr-defined]
+
+            svc.subscribe("events", on_events)
+            svc.subscribe("corners", on_corners)
+            pub = svc.publisher("frames")
+            raw = svc.session.declare_publisher(svc.keys.frames)
+            state = {"step": 0, "t": time.monotonic()}
+
+            def loop() -> bool:
+                if state["step"] == 0:
+                    assert pub.wait_matching(30.0)
+                    time.sleep(2.0)
+                    pub.put(m.frame_batch(imgs[0], 0, 0, "cam0"))
+                    pub.put(m.frame_batch(np.zeros((100, 120), np.uint8), 1, 1, "cam0"))  # wrong size
+                    raw.put(b"\x00garbage that is not an Arrow stream")  # not a message at all
+                    pub.put(m.frame_batch(imgs[1], 2, 2, "cam0"))
+                state["step"] += 1
+                with lock:
+                    done = 2 in corners and sum(e.kind == "rejected_message" for e in events) >= 2
+                if done or time.monotonic() - state["t"] > 60:
+                    return False
+                time.sleep(0.05)
+                return True
+
+            svc.run(loop)
+            raw.undeclare()
+    finally:
+        for p in procs[::-1]:
+            p.send_signal(signal.SIGTERM)
+            p.wait(timeout=20)
+    rejected = [e for e in events if e.kind == "rejected_message"]
+    assert any("120x100" in e.message for e in rejected), rejected
+    assert len(rejected) >= 2
+    assert corners[:1] == [0] and 2 in corners and 1 not in corners  # the good frames before and after
+    assert procs[1].returncode == 0

@@ -10,6 +10,7 @@ import argparse
 import logging
 
 from bridgecam.schemas import messages
+from bridgecam.schemas.codec import MessageError
 from bridgecam.services.common.runtime import Message
 from bridgecam.services.common.svcargs import EXIT_CONFIG, add_service_arguments, load_site_or_exit, make_service
 from bridgecam.services.detect.frameview import FrameError, FullFrame, RoiFrame
@@ -49,19 +50,28 @@ def run(args: argparse.Namespace) -> int:
         def on_frame(msg: Message) -> None:
             info = messages.frame_info(msg.batch)
             if (info.height, info.width) != shape_hw:
-                raise FrameError(
-                    f"frame {info.seq} is {info.width}x{info.height}, site camera is {shape_hw[1]}x{shape_hw[0]}"
+                raise MessageError(
+                    "bad_content",
+                    f"frame {info.seq} is {info.width}x{info.height}, the site's camera is {shape_hw[1]}x{shape_hw[0]}",
                 )
-            handle(FullFrame(messages.image_from_frame(msg.batch)), info.seq, info.t_capture_ns)
+            try:
+                view = FullFrame(messages.image_from_frame(msg.batch))
+            except FrameError as exc:  # wrong dtype or channels: a rejected message, counted, not a crash
+                raise MessageError("bad_content", f"frame {info.seq}: {exc}") from None
+            handle(view, info.seq, info.t_capture_ns)
 
         def on_rois(msg: Message) -> None:
             rf = messages.roi_frame_from_batch(msg.batch)
             if (rf.frame_height, rf.frame_width) != shape_hw:
-                raise FrameError(
-                    f"ROI frame {rf.seq} is from a {rf.frame_width}x{rf.frame_height} frame, site camera is "
-                    f"{shape_hw[1]}x{shape_hw[0]}"
+                raise MessageError(
+                    "bad_content",
+                    f"ROI frame {rf.seq} is from a {rf.frame_width}x{rf.frame_height} frame, the site's camera is "
+                    f"{shape_hw[1]}x{shape_hw[0]}",
                 )
-            view = RoiFrame([(c.x0, c.y0, c.pixels) for c in rf.crops], shape_hw)
+            try:
+                view = RoiFrame([(c.x0, c.y0, c.pixels) for c in rf.crops], shape_hw)
+            except FrameError as exc:  # a crop outside the frame
+                raise MessageError("bad_content", f"ROI frame {rf.seq}: {exc}") from None
             handle(view, rf.seq, rf.t_capture_ns)
 
         svc.subscribe("frames", on_frame)
