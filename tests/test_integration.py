@@ -322,3 +322,38 @@ def test_detect_service_rejects_bad_frames_counts_them_and_keeps_working(recorde
     assert len(rejected) >= 2
     assert corners[:1] == [0] and 2 in corners and 1 not in corners  # the good frames before and after
     assert procs[1].returncode == 0
+
+
+def test_the_whole_pipeline_stores_into_s3_compatible_object_storage(recorded: Path, tmp_path: Path) -> None:
+    boto3 = pytest.importorskip("boto3")
+    moto_server = pytest.importorskip("moto.server")
+    server = moto_server.ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
+    server.start()
+    try:
+        host, port = server.get_host_and_port()
+        url = f"http://{host}:{port}"
+        creds = {"AWS_ACCESS_KEY_ID": "k", "AWS_SECRET_ACCESS_KEY": "s", "AWS_DEFAULT_REGION": "us-east-1"}
+        s3 = boto3.client(
+            "s3", endpoint_url=url, region_name="us-east-1", aws_access_key_id="k", aws_secret_access_key="s"
+        )
+        s3.create_bucket(Bucket="bridgecam")
+        env = {**ENV, **creds}
+        p = subprocess.run(
+            [PY, "-m", "bridgecam.cli", "run", str(recorded / "site.toml"), "--router", f"tcp/127.0.0.1:{free_port()}",
+             "--exit-when-done", "--root", "s3://bridgecam/prod", "--s3-endpoint", url, "--no-view",
+             "--logs", str(tmp_path / "logs")],
+            capture_output=True, text=True, timeout=180, env=env,
+        )  # fmt: skip
+        assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
+        keys = [o["Key"] for o in s3.list_objects_v2(Bucket="bridgecam", Prefix="prod/")["Contents"]]
+        assert any("stream=displacements/bridge=sim/camera=cam0/date=" in k and k.endswith(".parquet") for k in keys)
+        import pyarrow.fs as pafs
+
+        from bridgecam.services.store.history import query_history
+
+        fs = pafs.S3FileSystem(access_key="k", secret_key="s", endpoint_override=url, scheme="http", region="us-east-1")
+        table = query_history("bridgecam/prod", fs, "displacements", "sim", "cam0")
+        assert table.num_rows == 8 * 5 * 2
+        assert sorted(set(table.column("seq").to_pylist())) == list(range(8))
+    finally:
+        server.stop()
