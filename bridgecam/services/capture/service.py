@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import sys
 import time
 
 from bridgecam.schemas import messages
@@ -39,7 +40,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         producer = Producer(site, n_frames=args.frames, roi=args.roi)
     except Exception as exc:  # SourceError, unknown scenario: a clear message, no traceback
-        print(f"error: cannot open the source: {exc}", flush=True)
+        print(f"error: cannot open the source: {exc}", file=sys.stderr, flush=True)
         return EXIT_CONFIG
     pace = args.pace or site.source.pace
     period_s = 1.0 / site.camera.fps

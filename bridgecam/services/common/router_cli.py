@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 from bridgecam.services.common.router import run_router
 from bridgecam.services.common.zconfig import add_zenoh_args
@@ -14,7 +15,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if args.mode not in (None, "router"):
-        print("error: the router runs in mode router")
+        print("error: the router runs in mode router", file=sys.stderr)
         return 2
     return run_router(
         args.listen,

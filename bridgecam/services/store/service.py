@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import sys
 import threading
 import time
 from pathlib import Path
@@ -146,7 +147,7 @@ def run(args: argparse.Namespace) -> int:
             region=args.s3_region,
         )
     except Exception as exc:  # StoreLocationError
-        print(f"error: store root {args.root}: {exc}")
+        print(f"error: store root {args.root}: {exc}", file=sys.stderr)
         return EXIT_CONFIG
     journal_dir = (
         Path(args.journal)
