@@ -100,40 +100,33 @@ def process(
     t0 = time.monotonic()
     n_bad = 0
     n = 0
+
+    def reject(item: Frame | BadFrame, reason: str) -> None:
+        log.warning("frame %d rejected: %s", item.seq, reason)
+        writers["events"].add(
+            messages.events_table(
+                [("bad_frame", item.name or str(item.seq), reason)],
+                bridge,
+                camera,
+                t_ns=item.t_capture_ns,
+                seq=item.seq,
+                service="process",
+                severity="warning",
+            )
+        )
+
     for item in frames_from(source, site.camera.fps):
         if max_frames is not None and n + n_bad >= max_frames:
             break
         if isinstance(item, BadFrame):
             n_bad += 1
-            log.warning("frame %d rejected: %s", item.seq, item.reason)
-            writers["events"].add(
-                messages.events_table(
-                    [("bad_frame", item.name or str(item.seq), item.reason)],
-                    bridge,
-                    camera,
-                    t_ns=item.t_capture_ns,
-                    seq=item.seq,
-                    service="process",
-                    severity="warning",
-                )
-            )
+            reject(item, item.reason)
             continue
         try:
             obs, result = pipe.step(FullFrame(item.image), item.seq, item.t_capture_ns)
         except FrameShapeError as exc:
             n_bad += 1
-            log.warning("frame %d rejected: %s", item.seq, exc)
-            writers["events"].add(
-                messages.events_table(
-                    [("bad_frame", item.name or str(item.seq), str(exc))],
-                    bridge,
-                    camera,
-                    t_ns=item.t_capture_ns,
-                    seq=item.seq,
-                    service="process",
-                    severity="warning",
-                )
-            )
+            reject(item, str(exc))
             continue
         n += 1
         writers["corners"].add(messages.corners_table(obs, bridge, camera))
