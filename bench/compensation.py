@@ -23,7 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from bridgecam.schemas.site import CompensationConfig, CompensationMethod, SiteConfig
+from bridgecam.evaluate import with_methods
+from bridgecam.schemas.site import SiteConfig
 from bridgecam.services.compensate.compensator import Compensator
 from bridgecam.types import FrameObservations, TargetObservation, TargetStatus
 
@@ -55,17 +56,10 @@ METHODS = ["none", "paper", "full_pose"]
 def _with_methods(
     site: SiteConfig, out_of_plane: bool = True, out_of_plane_window_s: float | None = None
 ) -> SiteConfig:
-    comp = CompensationConfig(
-        method=CompensationMethod.full_pose,
-        also_compute=[CompensationMethod.paper, CompensationMethod.none],
-        degenerate_ratio=site.compensation.degenerate_ratio,
-        tilt_check_tolerance_deg=site.compensation.tilt_check_tolerance_deg,
-        out_of_plane=out_of_plane,
-        out_of_plane_window_s=(
-            site.compensation.out_of_plane_window_s if out_of_plane_window_s is None else out_of_plane_window_s
-        ),
-    )
-    return site.model_copy(update={"compensation": comp})
+    extra: dict[str, object] = {"out_of_plane": out_of_plane}
+    if out_of_plane_window_s is not None:
+        extra["out_of_plane_window_s"] = out_of_plane_window_s
+    return with_methods(site, "full_pose", ["paper", "none"], **extra)
 
 
 def run_series(

@@ -171,13 +171,13 @@ def subsample(n_frames: int, count: int) -> list[int]:
     return sorted(set(np.linspace(0, n_frames - 1, count).round().astype(int).tolist()))
 
 
-def with_methods(site: SiteConfig, method: str, also: Sequence[str] = ()) -> SiteConfig:
-    """The same site with another primary compensation method and extra methods recorded beside it."""
+def with_methods(site: SiteConfig, method: str, also: Sequence[str] = (), **compensation: object) -> SiteConfig:
+    """The same site with another primary compensation method, extra methods recorded beside it, and any other
+    ``[compensation]`` fields overridden (e.g. ``out_of_plane=True``)."""
     from bridgecam.schemas.site import parse_site
 
     data = site.model_dump(mode="json")
-    data["compensation"]["method"] = method
-    data["compensation"]["also_compute"] = list(also)
+    data["compensation"].update(compensation, method=method, also_compute=list(also))
     return parse_site(data, origin="<with_methods>")
 
 
