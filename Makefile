@@ -10,8 +10,13 @@ $(BIN)/python:
 	$(PY) -m venv $(VENV) || python3 -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 
-$(STAMP): pyproject.toml | $(BIN)/python
-	$(BIN)/python -m pip install --quiet -e '.[test]'
+# Every distribution of the repository, in editable mode (services/*/ and the rest: see README.md, "Layout").
+PACKAGES := schemas services/common services/capture services/detect services/compensate services/store \
+	services/view sim app
+PYPROJECTS := $(addsuffix /pyproject.toml,$(PACKAGES))
+
+$(STAMP): $(PYPROJECTS) | $(BIN)/python
+	$(BIN)/python -m pip install --quiet $(foreach p,$(filter-out app,$(PACKAGES)),-e ./$(p)) -e './app[test]'
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -28,4 +33,5 @@ bench: $(STAMP)
 	$(BIN)/python bench/throughput.py
 
 clean:
-	rm -rf $(VENV) data build *.egg-info
+	rm -rf $(VENV) data build $(addsuffix /build,$(PACKAGES))
+	find . -name "*.egg-info" -prune -exec rm -rf {} +

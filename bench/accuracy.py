@@ -12,7 +12,7 @@ independent tasks (one per corner part, compensation scenario and end-to-end run
    paper <= 0.1 % and full pose <= 0.01 % of the uncorrected error (radial RMSE ratio) on the slide-table, outdoor
    and bridge-model scenarios; full pose max |error| <= 0.01 mm on roll, z-motion and out-of-plane (the last with
    out_of_plane=True, out_of_plane_window_s=0).
-3. End to end (bridgecam.evaluate: render -> Tracker -> Compensator, the live services' code), frames subsampled
+3. End to end (bridgecam.app.evaluate: render -> Tracker -> Compensator, the live services' code), frames subsampled
    evenly over each run, frame 0 (the reference) first; RMSE over all measuring targets and all frames but the
    reference frame. Primary method full_pose with also_compute paper and none (one run gives all three).
    Requirements: uncorrected RMSE of each outdoor run within +-20 % of the paper's "without" column; reduction
@@ -48,7 +48,7 @@ sys.path.insert(0, str(BENCH))
 import compensation as comp_bench  # noqa: E402
 import corners as corners_bench  # noqa: E402
 
-from bridgecam.evaluate import (  # noqa: E402
+from bridgecam.app.evaluate import (  # noqa: E402
     EvalResult,
     evaluate_scene,
     recompensate,
@@ -56,6 +56,7 @@ from bridgecam.evaluate import (  # noqa: E402
     with_methods,
     with_tilt,
 )
+from bridgecam.schemas.types import FrameResult  # noqa: E402
 from bridgecam.sim.scenarios import (  # noqa: E402
     PAPER_CORRECTED_RMSE_MM,
     PAPER_UNCORRECTED_RMSE_MM,
@@ -63,7 +64,6 @@ from bridgecam.sim.scenarios import (  # noqa: E402
     scene_site_config,
     uncorrected_rmse_mm,
 )
-from bridgecam.types import FrameResult  # noqa: E402
 
 log = logging.getLogger("bench.accuracy")
 OUT = BENCH / "results" / "accuracy.json"
@@ -440,7 +440,7 @@ def _frames_note(runs: dict[str, Any], names: list[str]) -> str:
 
 
 def report_e2e(runs: dict[str, Any], checks: list[Check]) -> list[str]:
-    lines = ["\n=== 3. End to end: rendered frames -> Tracker -> Compensator (bridgecam.evaluate), RMSE mm x/y ==="]
+    lines = ["\n=== 3. End to end: rendered frames -> Tracker -> Compensator (bridgecam.app.evaluate), RMSE mm x/y ==="]
     lines.append(
         "RMSE over all measuring targets and frames (frame 0 excluded: zero by construction). "
         "'fp' = full_pose (primary), 'pm' = the paper's method (also_compute), "
@@ -673,7 +673,7 @@ def main(argv: list[str] | None = None) -> int:
             "compensation_frames": plan.comp_frames,
             "e2e_frames_per_run": plan.frames,
             "corner_seed": plan.seed,
-            "subsampling": "frames spread evenly over each run with bridgecam.evaluate.subsample, frame 0 first; "
+            "subsampling": "frames spread evenly over each run with bridgecam.app.evaluate.subsample, frame 0 first; "
             "RMSE excludes frame 0",
         },
         "limits": {

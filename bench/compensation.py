@@ -23,10 +23,10 @@ from typing import Any
 
 import numpy as np
 
-from bridgecam.evaluate import with_methods
+from bridgecam.app.evaluate import with_methods
+from bridgecam.compensate.compensator import Compensator
 from bridgecam.schemas.site import SiteConfig
-from bridgecam.services.compensate.compensator import Compensator
-from bridgecam.types import FrameObservations, TargetObservation, TargetStatus
+from bridgecam.schemas.types import FrameObservations, TargetObservation, TargetStatus
 
 log = logging.getLogger("bench.compensation")
 
@@ -129,7 +129,7 @@ def sim_scenario(
     ``spread=False`` (the CLI): the scenario is built with ``n_frames=frames``. ``spread=True``: the scenario at
     its own length, ``frames`` frames spread evenly over it (frame 0 first), so slow drift is included.
     """
-    from bridgecam.evaluate import subsample
+    from bridgecam.app.evaluate import subsample
     from bridgecam.sim.scenarios import get_scenario, scene_site_config
 
     scene = get_scenario(name) if spread else get_scenario(name, n_frames=frames)

@@ -36,9 +36,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bridgecam.services.detect.frameview import FullFrame
-from bridgecam.services.detect.tracker import Tracker
-from bridgecam.services.detect.xcorner import (
+from bridgecam.detect.frameview import FullFrame
+from bridgecam.detect.tracker import Tracker
+from bridgecam.detect.xcorner import (
     auto_half_window_px,
     crb_xcorner_closed_form_px,
     crb_xcorner_px,

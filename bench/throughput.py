@@ -22,14 +22,14 @@ from pathlib import Path
 
 import numpy as np
 
+from bridgecam.capture.producer import Producer
+from bridgecam.common.net import free_port
+from bridgecam.common.runtime import Message, Service
+from bridgecam.common.zconfig import zenoh_config
+from bridgecam.detect.frameview import RoiFrame
+from bridgecam.detect.tracker import Tracker
 from bridgecam.schemas import messages
 from bridgecam.schemas.keys import Keys
-from bridgecam.services.capture.producer import Producer
-from bridgecam.services.common.runtime import Message, Service
-from bridgecam.services.common.zconfig import zenoh_config
-from bridgecam.services.detect.frameview import RoiFrame
-from bridgecam.services.detect.tracker import Tracker
-from bridgecam.services.supervisor import free_port
 from bridgecam.sim.scenarios import get_scenario, scene_site_config
 
 RESULTS = Path(__file__).parent / "results" / "throughput.json"
@@ -69,11 +69,13 @@ def run_once(site, frames, site_path: Path, paced_fps: float | None) -> dict[str
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     env = {**os.environ, "BRIDGECAM_LOG": "WARNING"}
-    procs = [subprocess.Popen([sys.executable, "-m", "bridgecam.cli", "router", "--listen", ep], env=env)]
+    procs = [subprocess.Popen([sys.executable, "-m", "bridgecam.common.cli", "router", "--listen", ep], env=env)]
     time.sleep(0.5)
     for name in ("compensate", "detect"):
         procs.append(
-            subprocess.Popen([sys.executable, "-m", "bridgecam.cli", name, str(site_path), "--connect", ep], env=env)
+            subprocess.Popen(
+                [sys.executable, "-m", "bridgecam.common.cli", name, str(site_path), "--connect", ep], env=env
+            )
         )
     keys = Keys(site.bridge, site.camera.id)
     sent_ns: dict[int, int] = {}

@@ -10,9 +10,9 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
-from bridgecam.camera import CameraModel
+from bridgecam.schemas.camera import CameraModel
 from bridgecam.schemas.site import SiteConfig, parse_site
-from bridgecam.types import FrameObservations, TargetObservation, TargetStatus
+from bridgecam.schemas.types import FrameObservations, TargetObservation, TargetStatus
 
 F64 = NDArray[np.float64]
 

@@ -13,10 +13,10 @@ import logging
 import sys
 from collections.abc import Sequence
 
+from bridgecam.common.runtime import Message, Service, setup_logging
+from bridgecam.common.zconfig import add_zenoh_args, zenoh_config
 from bridgecam.schemas.keys import Keys
 from bridgecam.schemas.messages import observations_from_table
-from bridgecam.services.common.runtime import Message, Service, setup_logging
-from bridgecam.services.common.zconfig import add_zenoh_args, zenoh_config
 
 log = logging.getLogger("example")
 

@@ -2,9 +2,9 @@
 
 import math
 
+from bridgecam.compensate.alarms import AlarmState
 from bridgecam.schemas.site import AlarmConfig
-from bridgecam.services.compensate.alarms import AlarmState
-from bridgecam.types import Displacement
+from bridgecam.schemas.types import Displacement
 
 
 def _d(seq: int, dx: float, dy: float = 0.0, target: str = "M1", fps: float = 10.0) -> Displacement:

@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from bridgecam.camera import CameraModel
+from bridgecam.schemas.camera import CameraModel
 
 
 def _points(n: int = 200, seed: int = 0) -> np.ndarray:

@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import pytest
 
-from bridgecam.camera import CameraModel
+from bridgecam.schemas.camera import CameraModel
 
 TILTED = CameraModel.from_physical(135.0, 3.45, 4096, 2160, 5.1, "right")
 

@@ -2,23 +2,42 @@
 
 from __future__ import annotations
 
+import importlib
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
-from bridgecam.cli import COMMANDS, build_parser
+from bridgecam.common.cli import PROVIDER, build_parser, describe, installed_commands, main
+
+ALL_COMMANDS = sorted(PROVIDER)
 
 
-@pytest.mark.parametrize("command", sorted(COMMANDS))
+def test_every_command_of_the_repository_is_installed_by_the_dev_install() -> None:
+    assert sorted(installed_commands()) == ALL_COMMANDS
+
+
+@pytest.mark.parametrize("command", ALL_COMMANDS)
 def test_every_subcommand_has_help(command: str, capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit) as exc:
-        build_parser().parse_args([command, "--help"])
+        build_parser(command).parse_args([command, "--help"])
     assert exc.value.code == 0
     out = capsys.readouterr().out
     assert f"bridgecam {command}" in out
-    assert COMMANDS[command][1].split(":")[0] in out  # the description
+    module = importlib.import_module(installed_commands()[command])
+    assert describe(module).split(":")[0].split()[0] in out  # the description
+
+
+def test_a_command_that_is_not_installed_names_its_distribution(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    only_capture = {"capture": "bridgecam.capture.service"}
+    monkeypatch.setattr("bridgecam.common.cli.installed_commands", lambda: only_capture)
+    assert main(["demo"]) == 2
+    assert "pip install ./app" in capsys.readouterr().err
+    assert main(["--log-level", "INFO", "view", "site.toml"]) == 2
+    assert "pip install ./services/view" in capsys.readouterr().err
 
 
 SERVICE_COMMANDS = ["capture", "detect", "compensate", "store", "view", "run", "process"]
@@ -34,7 +53,10 @@ def test_invalid_site_config_gives_a_clear_message_and_a_nonzero_exit(command: s
     )
     extra = ["--source", str(tmp_path), "--out", str(tmp_path / "o")] if command == "process" else []
     p = subprocess.run(
-        [sys.executable, "-m", "bridgecam.cli", command, str(bad), *extra], capture_output=True, text=True, timeout=60
+        [sys.executable, "-m", "bridgecam.common.cli", command, str(bad), *extra],
+        capture_output=True,
+        text=True,
+        timeout=60,
     )
     assert p.returncode == 2
     text = p.stdout + p.stderr
@@ -48,7 +70,7 @@ def test_process_reports_a_missing_source_folder_clearly(tmp_path: Path) -> None
         [
             sys.executable,
             "-m",
-            "bridgecam.cli",
+            "bridgecam.common.cli",
             "process",
             str(site),
             "--source",

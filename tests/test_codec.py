@@ -9,7 +9,7 @@ import pytest
 from bridgecam.schemas import codec
 from bridgecam.schemas import messages as m
 from bridgecam.schemas.codec import MessageError
-from bridgecam.types import CameraMotion, Displacement, FrameObservations, TargetObservation, TargetStatus
+from bridgecam.schemas.types import CameraMotion, Displacement, FrameObservations, TargetObservation, TargetStatus
 
 
 def _observations() -> FrameObservations:

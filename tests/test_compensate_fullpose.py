@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from compensate_scene import CAM, SLIDE, plate_corners, pose, world_corners
 
-from bridgecam.services.compensate import fullpose, paper, scale
+from bridgecam.compensate import fullpose, paper, scale
 
 REFS = ["A", "B"]
 IDS = list(SLIDE)

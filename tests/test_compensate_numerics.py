@@ -16,9 +16,9 @@ import pytest
 from compensate_scene import CAM, observe, pose, site, world_corners
 from scipy.spatial.transform import Rotation
 
-from bridgecam.services.compensate import fullpose, paper, scale
-from bridgecam.services.compensate.compensator import Compensator, _DzHistory, smooth_dz
-from bridgecam.types import DispFlag
+from bridgecam.compensate import fullpose, paper, scale
+from bridgecam.compensate.compensator import Compensator, _DzHistory, smooth_dz
+from bridgecam.schemas.types import DispFlag
 
 FAR = {"A": (-1.6, 0.4, 50.0), "P": (0.3, 0.2, 60.0), "B": (2.2, -0.3, 70.0)}
 CW = world_corners(FAR)

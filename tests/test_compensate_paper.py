@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from compensate_scene import CAM, SLIDE, plate_corners, pose, world_corners
 
-from bridgecam.services.compensate import paper, scale
+from bridgecam.compensate import paper, scale
 
 
 def _project(corners_w: dict[str, np.ndarray], R: np.ndarray, t: np.ndarray, ids: list[str]) -> np.ndarray:

@@ -7,8 +7,8 @@ import math
 import numpy as np
 from compensate_scene import SLIDE, observe, pose, site, world_corners
 
-from bridgecam.services.compensate.compensator import Compensator
-from bridgecam.types import DispFlag, TargetStatus
+from bridgecam.compensate.compensator import Compensator
+from bridgecam.schemas.types import DispFlag, TargetStatus
 
 CW = world_corners(SLIDE)
 TILTED_LAYOUT = {"A": (-0.22, 0.12, 6.1), "P1": (-0.06, -0.10, 6.7), "P2": (0.09, 0.05, 7.3), "B": (0.25, -0.14, 7.9)}
@@ -159,7 +159,7 @@ def test_reported_sigma_matches_monte_carlo_with_noisy_reference_image() -> None
 def test_smoothed_out_of_plane_follows_a_linear_trend_without_lag_and_averages_noise() -> None:
     from collections import deque
 
-    from bridgecam.services.compensate.compensator import smooth_dz
+    from bridgecam.compensate.compensator import smooth_dz
 
     rng = np.random.default_rng(1)
     t = np.arange(200) / 90.0

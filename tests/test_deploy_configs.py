@@ -9,7 +9,6 @@ import configparser
 import datetime as dt
 import ipaddress
 import json
-import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -17,6 +16,8 @@ from pathlib import Path
 
 import pytest
 import zenoh
+
+from bridgecam.common.net import free_port
 
 ROOT = Path(__file__).resolve().parent.parent
 DEPLOY = ROOT / "deploy"
@@ -30,12 +31,6 @@ SERVICES = ("capture", "detect", "compensate", "store", "view")
 
 
 # ---------------------------------------------------------------------------------------------- helpers
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def _set(conf: zenoh.Config, key: str, value: object) -> None:
     conf.insert_json5(key, json.dumps(value))
 
@@ -168,7 +163,7 @@ def test_tls_config_is_tls_only_mtls_and_deny_by_default() -> None:
 
 # ---------------------------------------------------------------------------------------------- plain router
 def test_plain_router_opens_on_a_loopback_port_and_routes(tmp_path: Path) -> None:
-    port = _free_port()
+    port = free_port()
     conf = zenoh.Config.from_file(str(DEPLOY / "router" / "router.json5"))
     _set(conf, "listen/endpoints", [f"tcp/127.0.0.1:{port}"])
     with zenoh.open(conf) as router:
@@ -182,7 +177,7 @@ def test_plain_router_opens_on_a_loopback_port_and_routes(tmp_path: Path) -> Non
 # ---------------------------------------------------------------------------------------------- TLS + ACL
 @pytest.fixture()
 def tls_router(tls_dir: Path) -> Iterator[str]:
-    port = _free_port()
+    port = free_port()
     conf = zenoh.Config.from_file(str(DEPLOY / "router" / "router-tls-acl.json5"))
     _set(conf, "listen/endpoints", [f"tls/127.0.0.1:{port}"])
     for key, name in {
@@ -241,7 +236,7 @@ def test_acl_confines_each_bridge_to_its_own_key_space(tls_router: str, tls_dir:
 
 # ---------------------------------------------------------------------------------------------- pier/central
 def test_pier_central_split_forwards_rois_not_full_frames(tls_dir: Path) -> None:
-    wan, central_lo, pier_lo = _free_port(), _free_port(), _free_port()
+    wan, central_lo, pier_lo = free_port(), free_port(), free_port()
     cconf = zenoh.Config.from_file(str(DEPLOY / "profiles" / "central.json5"))
     _set(cconf, "listen/endpoints", [f"tls/127.0.0.1:{wan}", f"tcp/127.0.0.1:{central_lo}"])
     for key, name in {

@@ -1,15 +1,15 @@
-"""Frame-to-frame tracking of targets (bridgecam.services.detect.tracker / frameview) on rendered frames."""
+"""Frame-to-frame tracking of targets (bridgecam.detect.tracker / frameview) on rendered frames."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
+from bridgecam.detect.frameview import FrameDtypeError, FrameShapeError, FullFrame, RoiFrame
+from bridgecam.detect.tracker import Tracker
 from bridgecam.schemas.site import SiteConfig, parse_site
-from bridgecam.services.detect.frameview import FrameDtypeError, FrameShapeError, FullFrame, RoiFrame
-from bridgecam.services.detect.tracker import Tracker
+from bridgecam.schemas.types import TargetStatus
 from bridgecam.sim.render import board_facing, render
-from bridgecam.types import TargetStatus
 
 H, W = 360, 720
 CENTRES = [np.array([180.0, 180.0]), np.array([520.0, 170.0])]

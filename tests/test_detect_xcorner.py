@@ -1,12 +1,12 @@
-"""Sub-pixel X-corner fit (bridgecam.services.detect.xcorner) on exactly rendered corners with known truth."""
+"""Sub-pixel X-corner fit (bridgecam.detect.xcorner) on exactly rendered corners with known truth."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from bridgecam.services.detect.acquire import acquire_target, find_all_targets
-from bridgecam.services.detect.xcorner import (
+from bridgecam.detect.acquire import acquire_target, find_all_targets
+from bridgecam.detect.xcorner import (
     CornerFit,
     auto_half_window_px,
     crb_xcorner_closed_form_px,

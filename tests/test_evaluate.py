@@ -1,11 +1,11 @@
-"""End-to-end evaluation (bridgecam.evaluate): rendered frames -> Tracker -> Compensator -> error vs exact truth."""
+"""End-to-end evaluation (bridgecam.app.evaluate): rendered frames -> Tracker -> Compensator -> error vs exact truth."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from bridgecam.evaluate import evaluate_scene, recompensate, subsample, with_methods, with_tilt
+from bridgecam.app.evaluate import evaluate_scene, recompensate, subsample, with_methods, with_tilt
 from bridgecam.sim.scenarios import get_scenario, scene_site_config
 
 

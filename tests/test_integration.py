@@ -15,8 +15,8 @@ import numpy as np
 import polars as pl
 import pytest
 
+from bridgecam.common.net import free_port
 from bridgecam.schemas.site import load_site, parse_site
-from bridgecam.services.supervisor import free_port
 from bridgecam.sim.export import export_scenario
 
 pytestmark = pytest.mark.timeout(240)
@@ -26,7 +26,9 @@ ENV = {**os.environ, "CI": "1", "BRIDGECAM_LOG": "INFO"}
 
 
 def _bc(*args: str, timeout: float = 180, check: bool = True) -> subprocess.CompletedProcess[str]:
-    p = subprocess.run([PY, "-m", "bridgecam.cli", *args], capture_output=True, text=True, timeout=timeout, env=ENV)
+    p = subprocess.run(
+        [PY, "-m", "bridgecam.common.cli", *args], capture_output=True, text=True, timeout=timeout, env=ENV
+    )
     if check and p.returncode != 0:
         raise AssertionError(
             f"bridgecam {' '.join(args)} exited {p.returncode}\n{p.stdout[-3000:]}\n{p.stderr[-3000:]}"
@@ -120,7 +122,9 @@ def test_pier_and_central_routers_linked_carry_regions_of_interest_to_the_centra
 
     def start(name: str, *args: str) -> None:
         f = open(logs / f"{name}.log", "wb")
-        procs[name] = subprocess.Popen([PY, "-m", "bridgecam.cli", *args], stdout=f, stderr=subprocess.STDOUT, env=ENV)
+        procs[name] = subprocess.Popen(
+            [PY, "-m", "bridgecam.common.cli", *args], stdout=f, stderr=subprocess.STDOUT, env=ENV
+        )
 
     try:
         start("router-central", "router", "--listen", f"tcp/127.0.0.1:{central}")
@@ -178,7 +182,7 @@ def test_a_crashed_service_is_restarted_and_the_restart_is_stored_as_an_event(re
         [
             PY,
             "-m",
-            "bridgecam.cli",
+            "bridgecam.common.cli",
             "run",
             str(recorded / "site.toml"),
             "--router",
@@ -203,7 +207,9 @@ def test_a_crashed_service_is_restarted_and_the_restart_is_stored_as_an_event(re
         while time.monotonic() < deadline and pid is None:
             time.sleep(0.5)
             out = subprocess.run(
-                ["pgrep", "-f", f"bridgecam.cli compensate {recorded / 'site.toml'}"], capture_output=True, text=True
+                ["pgrep", "-f", f"bridgecam.common.cli compensate {recorded / 'site.toml'}"],
+                capture_output=True,
+                text=True,
             )
             pids = [int(x) for x in out.stdout.split()]
             pid = pids[0] if pids else None
@@ -257,10 +263,10 @@ def test_detect_service_rejects_bad_frames_counts_them_and_keeps_working(recorde
 
     import cv2
 
+    from bridgecam.common.runtime import Service
+    from bridgecam.common.zconfig import zenoh_config
     from bridgecam.schemas import messages as m
     from bridgecam.schemas.keys import Keys
-    from bridgecam.services.common.runtime import Service
-    from bridgecam.services.common.zconfig import zenoh_config
 
     site = load_site(recorded / "site.toml")
     ep = f"tcp/127.0.0.1:{free_port()}"
@@ -272,7 +278,9 @@ def test_detect_service_rejects_bad_frames_counts_them_and_keeps_working(recorde
         ("detect", ["detect", str(recorded / "site.toml"), "--connect", ep]),
     ):
         f = open(logs / f"{name}.log", "wb")
-        procs.append(subprocess.Popen([PY, "-m", "bridgecam.cli", *args], stdout=f, stderr=subprocess.STDOUT, env=ENV))
+        procs.append(
+            subprocess.Popen([PY, "-m", "bridgecam.common.cli", *args], stdout=f, stderr=subprocess.STDOUT, env=ENV)
+        )
         time.sleep(0.5)
     events: list[m.Event] = []
     corners: list[int] = []
@@ -339,7 +347,7 @@ def test_the_whole_pipeline_stores_into_s3_compatible_object_storage(recorded: P
         s3.create_bucket(Bucket="bridgecam")
         env = {**ENV, **creds}
         p = subprocess.run(
-            [PY, "-m", "bridgecam.cli", "run", str(recorded / "site.toml"), "--router", f"tcp/127.0.0.1:{free_port()}",
+            [PY, "-m", "bridgecam.common.cli", "run", str(recorded / "site.toml"), "--router", f"tcp/127.0.0.1:{free_port()}",
              "--exit-when-done", "--root", "s3://bridgecam/prod", "--s3-endpoint", url, "--no-view",
              "--logs", str(tmp_path / "logs")],
             capture_output=True, text=True, timeout=180, env=env,
@@ -349,7 +357,7 @@ def test_the_whole_pipeline_stores_into_s3_compatible_object_storage(recorded: P
         assert any("stream=displacements/bridge=sim/camera=cam0/date=" in k and k.endswith(".parquet") for k in keys)
         import pyarrow.fs as pafs
 
-        from bridgecam.services.store.history import query_history
+        from bridgecam.store.history import query_history
 
         fs = pafs.S3FileSystem(access_key="k", secret_key="s", endpoint_override=url, scheme="http", region="us-east-1")
         table = query_history("bridgecam/prod", fs, "displacements", "sim", "cam0")

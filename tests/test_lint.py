@@ -9,12 +9,10 @@ RUFF = Path(sys.executable).parent / "ruff"
 
 
 def test_ruff_check_passes() -> None:
-    p = subprocess.run([str(RUFF), "check", "bridgecam", "bench", "tests"], cwd=ROOT, capture_output=True, text=True)
+    p = subprocess.run([str(RUFF), "check", "."], cwd=ROOT, capture_output=True, text=True)
     assert p.returncode == 0, p.stdout + p.stderr
 
 
 def test_ruff_format_is_applied() -> None:
-    p = subprocess.run(
-        [str(RUFF), "format", "--check", "bridgecam", "bench", "tests"], cwd=ROOT, capture_output=True, text=True
-    )
+    p = subprocess.run([str(RUFF), "format", "--check", "."], cwd=ROOT, capture_output=True, text=True)
     assert p.returncode == 0, p.stdout + p.stderr

@@ -19,11 +19,8 @@ import zenoh
 pytest.register_assert_rewrite("zenoh_fixtures")  # before the import: it is also loaded as a plugin below
 from zenoh_fixtures import RouterProcess, client_config, free_port, subprocess_env
 
-from bridgecam.schemas import codec
-from bridgecam.schemas import messages as m
-from bridgecam.schemas.keys import Keys
-from bridgecam.services.common import runtime as rt
-from bridgecam.services.common.runtime import (
+from bridgecam.common import runtime as rt
+from bridgecam.common.runtime import (
     EXIT_CIRCUIT_OPEN,
     QOS,
     Message,
@@ -32,8 +29,11 @@ from bridgecam.services.common.runtime import (
     Service,
     Stamp,
 )
-from bridgecam.services.common.zconfig import ZenohConfigError, add_zenoh_args, zenoh_config
-from bridgecam.types import Displacement, FrameObservations, TargetObservation, TargetStatus
+from bridgecam.common.zconfig import ZenohConfigError, add_zenoh_args, zenoh_config
+from bridgecam.schemas import codec
+from bridgecam.schemas import messages as m
+from bridgecam.schemas.keys import Keys
+from bridgecam.schemas.types import Displacement, FrameObservations, TargetObservation, TargetStatus
 
 pytest_plugins = ["zenoh_fixtures"]  # the router / router_endpoint fixtures
 

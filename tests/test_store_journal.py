@@ -14,7 +14,7 @@ import pyarrow as pa
 import pytest
 from store_testdata import displacement_batch
 
-from bridgecam.services.store.journal import (
+from bridgecam.store.journal import (
     EOS_MARKER,
     FsyncPolicy,
     Journal,
@@ -126,7 +126,7 @@ def test_every_acknowledged_batch_survives_a_killed_process(tmp_path: Path) -> N
         import os, signal, sys
         sys.path.insert(0, {str(Path(__file__).parent)!r})
         from store_testdata import displacement_batch
-        from bridgecam.services.store.journal import Journal
+        from bridgecam.store.journal import Journal
         j = Journal({str(tmp_path)!r}, {STREAM!r}, {SOURCE!r}, roll_bytes=4000)
         for seq in range(25):
             if j.append(displacement_batch(seq)).durable:

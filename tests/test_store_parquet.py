@@ -20,8 +20,8 @@ from store_testdata import (
 )
 
 from bridgecam.schemas.messages import SCHEMAS
-from bridgecam.services.store.journal import Journal, segment_name
-from bridgecam.services.store.parquet_sink import (
+from bridgecam.store.journal import Journal, segment_name
+from bridgecam.store.parquet_sink import (
     STAGING_DIR,
     ParquetSink,
     parse_part_name,

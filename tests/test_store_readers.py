@@ -29,10 +29,10 @@ from store_testdata import (
 )
 
 from bridgecam.schemas.messages import SCHEMAS
-from bridgecam.services.store.fs import filesystem_for
-from bridgecam.services.store.history import StoreQueryError, query_history
-from bridgecam.services.store.journal import Journal
-from bridgecam.services.store.parquet_sink import ParquetSink
+from bridgecam.store.fs import filesystem_for
+from bridgecam.store.history import StoreQueryError, query_history
+from bridgecam.store.journal import Journal
+from bridgecam.store.parquet_sink import ParquetSink
 
 STORED = ("corners", "displacements", "motion", "events", "health")
 TARGETS = ("R1", "R2", "M1")

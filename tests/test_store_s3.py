@@ -27,10 +27,10 @@ from store_testdata import (
     run_doc_example,
 )
 
-from bridgecam.services.store.fs import filesystem_for, polars_storage_options
-from bridgecam.services.store.history import query_history
-from bridgecam.services.store.journal import Journal
-from bridgecam.services.store.parquet_sink import STAGING_DIR, ParquetSink
+from bridgecam.store.fs import filesystem_for, polars_storage_options
+from bridgecam.store.history import query_history
+from bridgecam.store.journal import Journal
+from bridgecam.store.parquet_sink import STAGING_DIR, ParquetSink
 
 boto3 = pytest.importorskip("boto3")
 moto_server = pytest.importorskip("moto.server")

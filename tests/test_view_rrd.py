@@ -15,8 +15,9 @@ import numpy as np
 import pytest
 import rerun as rr
 
-from bridgecam.services.view import paths
-from bridgecam.services.view.recorder import ViewInputError, ViewRecorder, ViewSinkError, parse_sink
+from bridgecam.common.net import free_port
+from bridgecam.view import paths
+from bridgecam.view.recorder import ViewInputError, ViewRecorder, ViewSinkError, parse_sink
 
 RERUN_CLI = Path(sys.executable).parent / "rerun"
 TARGETS = [("P1", "reference"), ("M1", "measuring"), ("M2", "measuring"), ("P2", "reference")]
@@ -296,14 +297,8 @@ def test_bad_input_raises_typed_errors(tmp_path: Path) -> None:
             rec.log_event(T0_NS, "alarm", "panic", "M1", "x")
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def test_serve_sink_hosts_a_grpc_server_until_closed() -> None:
-    port = _free_port()
+    port = free_port()
     rec = ViewRecorder("b01", "cam0", TARGETS, "serve", grpc_port=port, server_memory_limit="32MiB")
     assert rec.uri is not None and f":{port}/proxy" in rec.uri
     with socket.create_connection(("127.0.0.1", port), timeout=2):

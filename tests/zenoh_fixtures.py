@@ -26,16 +26,10 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from bridgecam.services.common.zconfig import zenoh_config
+from bridgecam.common.net import free_port
+from bridgecam.common.zconfig import zenoh_config
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago (bind to port 0)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def wait_for_port(port: int, timeout_s: float = 10.0, proc: subprocess.Popen[bytes] | None = None) -> None:
@@ -64,7 +58,7 @@ def subprocess_env() -> dict[str, str]:
 
 
 class RouterProcess:
-    """``python -m bridgecam.services.common.router`` on a fixed loopback port; can be restarted."""
+    """``python -m bridgecam.common.router`` on a fixed loopback port; can be restarted."""
 
     def __init__(self, port: int | None = None) -> None:
         self.port = port or free_port()
@@ -76,7 +70,7 @@ class RouterProcess:
             [
                 sys.executable,
                 "-m",
-                "bridgecam.services.common.router",
+                "bridgecam.common.router",
                 "--listen",
                 self.endpoint,
                 "--log-level",

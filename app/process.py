@@ -1,0 +1,183 @@
+"""``bridgecam process SITE.toml --source DIR_OR_VIDEO --out OUTDIR``: offline detection + compensation.
+
+Runs the same cores as the live services (:class:`bridgecam.app.pipeline.MeasurementPipeline`) over recorded frames
+(an image folder in frame order, or a video file) and writes Parquet files into OUTDIR:
+``displacements.parquet``, ``corners.parquet``, ``motion.parquet``, ``events.parquet`` (the column sets of the
+``displacements``, ``corners``, ``motion`` and ``events`` message schemas, ``docs/storage.md``).
+Unreadable frames are counted, logged and recorded as events; they never stop the run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from bridgecam.app.pipeline import MeasurementPipeline
+from bridgecam.capture.sources import BadFrame, Frame, SourceError, folder_frames, video_frames
+from bridgecam.detect.frameview import FrameShapeError, FullFrame
+from bridgecam.schemas import messages
+from bridgecam.schemas.site import SiteConfig, SiteConfigError, load_site
+
+log = logging.getLogger("bridgecam.app.process")
+
+
+class _TableWriter:
+    """Streams record batches of one schema into one Parquet file."""
+
+    def __init__(self, path: Path, schema: pa.Schema) -> None:
+        self.path = path
+        self.schema = schema
+        self.writer: pq.ParquetWriter | None = None
+        self.pending: list[pa.RecordBatch] = []
+        self.rows = 0
+
+    def add(self, batch: pa.RecordBatch) -> None:
+        if batch.num_rows == 0:
+            return
+        self.pending.append(batch)
+        self.rows += batch.num_rows
+        if sum(b.num_rows for b in self.pending) >= 50_000:
+            self._flush()
+
+    def _flush(self) -> None:
+        if not self.pending:
+            return
+        table = pa.Table.from_batches(self.pending, schema=self.schema)
+        if self.writer is None:
+            self.writer = pq.ParquetWriter(self.path, self.schema, compression="zstd")
+        self.writer.write_table(table, row_group_size=256_000)
+        self.pending.clear()
+
+    def close(self) -> None:
+        self._flush()
+        if self.writer is None:  # an empty file with the schema, so readers see the columns
+            pq.write_table(self.schema.empty_table(), self.path)
+        else:
+            self.writer.close()
+
+
+@dataclass
+class ProcessSummary:
+    frames: int
+    bad_frames: int
+    displacement_rows: int
+    corner_rows: int
+    event_rows: int
+    seconds: float
+    lost: dict[str, int]
+
+
+def frames_from(source: str, fps: float) -> Iterator[Frame | BadFrame]:
+    p = Path(source)
+    if p.is_dir():
+        return folder_frames(p, fps)
+    return video_frames(str(p), fps)
+
+
+def process(
+    site: SiteConfig,
+    source: str,
+    out: Path,
+    max_frames: int | None = None,
+    progress_every: int = 100,
+) -> ProcessSummary:
+    """Detect and compensate every frame of ``source``; write Parquet to ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    bridge, camera = site.bridge, site.camera.id
+    pipe = MeasurementPipeline(site)
+    writers = {
+        name: _TableWriter(out / f"{name}.parquet", messages.SCHEMAS[name])
+        for name in ("displacements", "corners", "motion", "events")
+    }
+    t0 = time.monotonic()
+    n_bad = 0
+    n = 0
+
+    def reject(item: Frame | BadFrame, reason: str) -> None:
+        log.warning("frame %d rejected: %s", item.seq, reason)
+        writers["events"].add(
+            messages.events_table(
+                [("bad_frame", item.name or str(item.seq), reason)],
+                bridge,
+                camera,
+                t_ns=item.t_capture_ns,
+                seq=item.seq,
+                service="process",
+                severity="warning",
+            )
+        )
+
+    for item in frames_from(source, site.camera.fps):
+        if max_frames is not None and n + n_bad >= max_frames:
+            break
+        if isinstance(item, BadFrame):
+            n_bad += 1
+            reject(item, item.reason)
+            continue
+        try:
+            obs, result = pipe.step(FullFrame(item.image), item.seq, item.t_capture_ns)
+        except FrameShapeError as exc:
+            n_bad += 1
+            reject(item, str(exc))
+            continue
+        n += 1
+        writers["corners"].add(messages.corners_table(obs, bridge, camera))
+        writers["displacements"].add(messages.displacements_table(result.displacements, bridge, camera))
+        writers["motion"].add(messages.motion_table(result.motion, bridge, camera))
+        if result.events:
+            writers["events"].add(
+                messages.events_table(
+                    result.events, bridge, camera, t_ns=result.t_capture_ns, seq=result.seq, service="process"
+                )
+            )
+        if progress_every and n % progress_every == 0:
+            rate = n / max(time.monotonic() - t0, 1e-9)
+            log.info("processed %d frames (%.1f frames/s), %d rejected", n, rate, n_bad)
+    for w in writers.values():
+        w.close()
+    summary = ProcessSummary(
+        frames=n,
+        bad_frames=n_bad,
+        displacement_rows=writers["displacements"].rows,
+        corner_rows=writers["corners"].rows,
+        event_rows=writers["events"].rows,
+        seconds=time.monotonic() - t0,
+        lost=dict(pipe.counts.lost),
+    )
+    return summary
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("site", help="site configuration (TOML)")
+    p.add_argument("--source", required=True, help="image folder (frames in name order) or video file")
+    p.add_argument("--out", required=True, type=Path, help="output folder for the Parquet files")
+    p.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        site = load_site(args.site)
+    except SiteConfigError as exc:
+        print(exc, file=sys.stderr)
+        return 2
+    try:
+        s = process(site, args.source, args.out, max_frames=args.max_frames)
+    except SourceError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(
+        f"processed {s.frames} frames in {s.seconds:.1f} s ({s.frames / max(s.seconds, 1e-9):.1f} frames/s), "
+        f"{s.bad_frames} rejected; wrote {s.displacement_rows} displacement rows, {s.corner_rows} corner rows, "
+        f"{s.event_rows} events to {args.out}"
+    )
+    for tid, k in sorted(s.lost.items()):
+        print(f"  target {tid}: not usable in {k} frames")
+    return 0

@@ -1,0 +1,160 @@
+"""Capture core: turns a source into published frames — the full image, or only the regions detect asked for.
+
+Pure (no Zenoh). In region-of-interest mode a 4096x2160 frame leaves the pier as a few crops around the targets
+(``roi_frame`` messages) instead of 8.8 MB; before detect has asked for regions, the configured search regions
+are sent (or the whole frame when a target has no configured position).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from bridgecam.capture.sources import BadFrame, Frame, open_source
+from bridgecam.schemas.messages import RoiCrop
+from bridgecam.schemas.regions import Region, merge_regions
+from bridgecam.schemas.site import SiteConfig
+
+__all__ = ["Captured", "Producer", "Region", "initial_regions", "merge_regions", "thumbnail_jpeg"]
+
+log = logging.getLogger(__name__)
+
+
+def initial_regions(site: SiteConfig, margin_px: int = 400) -> list[Region]:
+    """Regions sent before detect has asked for any: each target's search region (or approx position +- margin).
+
+    A target with neither gives the whole frame (acquisition from the whole image).
+    """
+    W, H = site.camera.width_px, site.camera.height_px
+    out: list[Region] = []
+    for t in site.targets:
+        if t.search_region_px is not None:
+            x0, y0, w, h = (int(v) for v in t.search_region_px)
+            out.append((x0, y0, w, h))
+        elif t.approx_xy_px is not None:
+            x, y = t.approx_xy_px
+            x0, y0 = max(0, int(x - margin_px)), max(0, int(y - margin_px))
+            out.append((x0, y0, min(W, int(x + margin_px)) - x0, min(H, int(y + margin_px)) - y0))
+        else:
+            return [(0, 0, W, H)]
+    return merge_regions(out)
+
+
+@dataclass
+class Captured:
+    seq: int
+    t_capture_ns: int
+    image: NDArray[Any] | None = None  # full frame (full mode)
+    crops: list[RoiCrop] | None = None  # region-of-interest mode
+    bad: str | None = None  # why the frame could not be read
+
+
+class Producer:
+    """Frames of the site's source, as full images or as crops of requested regions."""
+
+    def __init__(self, site: SiteConfig, n_frames: int | None = None, roi: bool = False, seed: int = 0) -> None:
+        self.site = site
+        self.roi = roi
+        self.shape_hw = (site.camera.height_px, site.camera.width_px)
+        self.frames = 0
+        self.bad = 0
+        self._scene: Any = None
+        self._it: Iterator[Frame | BadFrame] | None = None
+        if n_frames is None and site.source.duration_s is not None:
+            n_frames = int(round(site.source.duration_s * site.camera.fps))
+        if site.source.kind == "synthetic":
+            from bridgecam.sim.scenarios import get_scenario
+
+            self._scene = get_scenario(site.source.scenario)
+            self.n_frames = self._scene.n_frames if n_frames is None else min(n_frames, self._scene.n_frames)
+            self._seed = seed
+            # synthetic capture times start now (the scene's own clock is relative), like a live camera's
+            self._t_offset_ns = time.time_ns() - int(self._scene.t_ns(0))
+        else:
+            self._it = open_source(site, n_frames)
+            self.n_frames = n_frames if n_frames is not None else -1
+        self._i = 0
+
+    @property
+    def scene(self) -> Any:
+        """The synthetic scene (None for real sources)."""
+        return self._scene
+
+    def next(self, regions: Sequence[Region] | None) -> Captured | None:
+        """The next frame (None at the end of the source); ``regions`` are used in ROI mode."""
+        regs = merge_regions(regions) if regions else None
+        if self._scene is not None:
+            return self._next_synthetic(regs)
+        assert self._it is not None
+        try:
+            item = next(self._it)
+        except StopIteration:
+            return None
+        if isinstance(item, BadFrame):
+            self.bad += 1
+            return Captured(item.seq, item.t_capture_ns, bad=item.reason)
+        if item.image.shape[:2] != self.shape_hw:
+            self.bad += 1
+            h, w = item.image.shape[:2]
+            return Captured(
+                item.seq,
+                item.t_capture_ns,
+                bad=f"frame is {w}x{h}, the site's camera is {self.shape_hw[1]}x{self.shape_hw[0]}",
+            )
+        self.frames += 1
+        if not self.roi:
+            return Captured(item.seq, item.t_capture_ns, image=item.image)
+        crops = [
+            RoiCrop(f"r{k}", x0, y0, np.ascontiguousarray(item.image[y0 : y0 + h, x0 : x0 + w]))
+            for k, (x0, y0, w, h) in enumerate(regs or initial_regions(self.site))
+        ]
+        return Captured(item.seq, item.t_capture_ns, crops=crops)
+
+    def _next_synthetic(self, regs: list[Region] | None) -> Captured | None:
+        i = self._i
+        if i >= self.n_frames:
+            return None
+        self._i += 1
+        self.frames += 1
+        scene = self._scene
+        t = int(scene.t_ns(i)) + self._t_offset_ns
+        rng = np.random.default_rng([self._seed, 7919, i])
+        if not self.roi:
+            return Captured(i, t, image=scene.render(i, rng=rng))
+        crops = [
+            RoiCrop(f"r{k}", x0, y0, scene.render(i, region=(x0, y0, w, h), rng=rng))
+            for k, (x0, y0, w, h) in enumerate(regs or initial_regions(self.site))
+        ]
+        return Captured(i, t, crops=crops)
+
+
+def thumbnail_jpeg(
+    captured: Captured, shape_hw: tuple[int, int], width_px: int = 640, quality: int = 80, background_dn: int = 0
+) -> tuple[bytes, float]:
+    """A small JPEG of the whole frame (ROI mode: the crops pasted on a flat canvas). Returns (jpeg, scale)."""
+    H, W = shape_hw
+    scale = min(1.0, width_px / W)
+    tw, th = max(1, int(round(W * scale))), max(1, int(round(H * scale)))
+    if captured.image is not None:
+        small = cv2.resize(captured.image, (tw, th), interpolation=cv2.INTER_AREA)
+    else:
+        small = np.full((th, tw), background_dn, dtype=np.uint8)
+        for c in captured.crops or []:
+            x0, y0 = int(c.x0 * scale), int(c.y0 * scale)
+            cw, ch = max(1, int(round(c.w * scale))), max(1, int(round(c.h * scale)))
+            patch = cv2.resize(c.pixels, (cw, ch), interpolation=cv2.INTER_AREA)
+            patch = patch[: th - y0, : tw - x0]
+            small[y0 : y0 + patch.shape[0], x0 : x0 + patch.shape[1]] = patch
+    if small.dtype != np.uint8:
+        small = (small / 256).astype(np.uint8)
+    ok, buf = cv2.imencode(".jpg", small, [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise RuntimeError("JPEG encoding failed")
+    return buf.tobytes(), scale

@@ -1,0 +1,126 @@
+"""capture service: reads the site's source, publishes full frames or regions of interest, and thumbnails.
+
+Full frames (``…/frames``) suit a capture and a detect on one host (shared memory); in region-of-interest mode
+(``--roi``) only the crops around the targets cross the network (``…/rois``), following detect's requests
+(``…/roi_requests``). A thumbnail of the whole frame goes to ``…/thumbnails`` about once a second for the view.
+An unreadable frame is counted and published as a ``bad_frame`` event, never silently skipped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+
+from bridgecam.capture.producer import Producer, Region, thumbnail_jpeg
+from bridgecam.common.runtime import EXIT_ERROR, Message
+from bridgecam.common.svcargs import EXIT_CONFIG, add_service_arguments, load_site_or_exit, make_service
+from bridgecam.schemas import messages
+from bridgecam.schemas.messages import RoiCrop
+
+log = logging.getLogger("bridgecam.capture")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_service_arguments(p)
+    p.add_argument("--roi", action="store_true", help="publish only regions of interest that follow the targets")
+    p.add_argument("--frames", type=int, default=None, help="stop after this many frames")
+    p.add_argument("--pace", choices=["realtime", "fast"], default=None, help="override the site's source pace")
+    p.add_argument("--thumbnail-hz", type=float, default=1.0, help="thumbnail rate (0: none)")
+    p.add_argument("--thumbnail-width", type=int, default=640, help="thumbnail width in px")
+    p.add_argument("--wait-detect-s", type=float, default=30.0, help="wait this long for a detect service to appear")
+    p.add_argument("--source-id", default=None, help="source id stamped on frames (default the camera id)")
+
+
+def run(args: argparse.Namespace) -> int:
+    site = load_site_or_exit(args.site)
+    if site is None:
+        return EXIT_CONFIG
+    try:
+        producer = Producer(site, n_frames=args.frames, roi=args.roi)
+    except Exception as exc:  # SourceError, unknown scenario: a clear message, no traceback
+        print(f"error: cannot open the source: {exc}", file=sys.stderr, flush=True)
+        return EXIT_CONFIG
+    pace = args.pace or site.source.pace
+    period_s = 1.0 / site.camera.fps
+    source_id = args.source_id or site.camera.id
+    shape_hw = producer.shape_hw
+    requested: dict[str, Region] = {}
+
+    with make_service("capture", site, args) as svc:
+        frames_pub = svc.publisher("frames")
+        rois_pub = svc.publisher("rois")
+        thumbs_pub = svc.publisher("thumbnails")
+
+        def on_roi_requests(msg: Message) -> None:
+            for r in messages.roi_requests_from(msg.batch):
+                requested[r.target_id] = (r.x0, r.y0, r.w, r.h)
+
+        svc.subscribe("roi_requests", on_roi_requests)
+        if _wait_for(svc, "detect", args.wait_detect_s):
+            (rois_pub if args.roi else frames_pub).wait_matching(timeout_s=args.wait_detect_s)
+
+        state = {"t_next": time.monotonic(), "t_thumb": -1e18, "n": 0}
+
+        def loop() -> bool:
+            if pace == "realtime":
+                delay = state["t_next"] - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+                state["t_next"] = max(state["t_next"] + period_s, time.monotonic() - period_s)
+            cap = producer.next(list(requested.values()) if args.roi else None)
+            if cap is None:
+                svc.event(
+                    "source_finished",
+                    source_id,
+                    f"{producer.frames} frames published, {producer.bad} unreadable",
+                    seq=producer.frames + producer.bad - 1,
+                )
+                log.info("source finished: %d frames, %d unreadable", producer.frames, producer.bad)
+                return False
+            if cap.bad is not None:
+                svc.event("bad_frame", source_id, cap.bad, severity="warning", seq=cap.seq)
+                return True
+            if cap.image is not None:
+                frames_pub.put(messages.frame_batch(cap.image, cap.seq, cap.t_capture_ns, source_id))
+            elif cap.crops:
+                crops = [RoiCrop(c.target_id, c.x0, c.y0, c.pixels) for c in cap.crops]
+                rois_pub.put(messages.roi_batch(crops, cap.seq, cap.t_capture_ns, source_id, shape_hw[1], shape_hw[0]))
+            if args.thumbnail_hz > 0 and cap.t_capture_ns - state["t_thumb"] >= 1e9 / args.thumbnail_hz:
+                state["t_thumb"] = cap.t_capture_ns
+                bg = int(producer.scene.background_dn) if producer.scene is not None else 0
+                jpeg, scale = thumbnail_jpeg(cap, shape_hw, args.thumbnail_width, background_dn=bg)
+                thumbs_pub.put(
+                    messages.thumbnail_batch(
+                        jpeg, cap.seq, cap.t_capture_ns, source_id, shape_hw[1], shape_hw[0], scale
+                    )
+                )
+            state["n"] += 1
+            return True
+
+        try:
+            return svc.run(loop)
+        except Exception:
+            log.exception("capture failed")
+            return EXIT_ERROR
+
+
+def _wait_for(svc: object, service: str, timeout_s: float) -> bool:
+    """Wait until a ``service`` liveliness token of this camera exists (so the first frames are not lost)."""
+    from bridgecam.common.runtime import Service
+
+    assert isinstance(svc, Service)
+    deadline = time.monotonic() + timeout_s
+    key = svc.keys.live(service)
+    while time.monotonic() < deadline and not svc.stopping:
+        try:
+            replies = list(svc.session.liveliness().get(key, timeout=1.0))
+        except Exception as exc:
+            log.debug("liveliness get: %s", exc)
+            replies = []
+        if any(getattr(r, "ok", None) is not None for r in replies):
+            return True
+        time.sleep(0.2)
+    log.warning("no %s service appeared within %.0f s; publishing anyway", service, timeout_s)
+    return False

@@ -1,0 +1,640 @@
+"""The stateful compensation core shared by the live service and ``bridgecam process`` (METHOD.md §2-4).
+
+:class:`Compensator` takes one :class:`~bridgecam.schemas.types.FrameObservations` at a time and returns a
+:class:`~bridgecam.schemas.types.FrameResult`: per measuring unit, one :class:`~bridgecam.schemas.types.Displacement` per
+(target, method) for the primary method and every method of ``compensation.also_compute`` (reference
+targets included: their residual, ~0, is a noise/haze indicator), one :class:`~bridgecam.schemas.types.CameraMotion`
+per (unit, method) except ``none``, and events ``(kind, subject, message)``.
+
+Reference frame: per unit, the first frame in which all its references and measuring targets are usable
+(status OK or DOUBTFUL with finite corners). Until then its records are NaN + ``REFERENCE_MISSING``.
+
+Rules (DESIGN.md): a lost or doubtful target gives NaN with ``TARGET_LOST`` / ``TARGET_DOUBTFUL``, never a held
+value; a unit with fewer than two usable references gives NaN + ``REFERENCE_MISSING`` for the compensated
+methods; a degenerate unit gives NaN + ``DEGENERATE_UNIT`` and one ``degenerate_unit`` event.
+
+Event kinds: ``reference_set``, ``degenerate_unit``, ``target_lost``, ``target_doubtful``,
+``target_recovered``, ``reference_missing``, ``reference_disagrees``, ``tilt_mismatch``, ``tilt_unchecked``,
+``haze``, ``haze_cleared``. State changes are reported once, on the transition.
+
+Haze indicator (METHOD.md §4): per unit, the rolling standard deviation over ``haze_window_frames`` of the
+reference targets' jitter components: their compensated residual (dx, dy) under the primary method and the
+camera-motion-free corner-pair jitter ``s_T ((c_1 - c_0)(i) - (c_1 - c_0)(ref)) / sqrt(2)``. The latter is
+needed because with exactly two references the pose (or ``K``, ``Delta``) absorbs the references' centre
+jitter completely. Above ``haze_threshold_mm`` the unit's records carry ``HAZE``.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from bridgecam.compensate import fullpose, paper, scale, tiltcheck
+from bridgecam.schemas.camera import CameraModel
+from bridgecam.schemas.site import CompensationMethod, SiteConfig, UnitConfig
+from bridgecam.schemas.types import CameraMotion, DispFlag, Displacement, FrameObservations, FrameResult, TargetStatus
+
+F64 = NDArray[np.float64]
+log = logging.getLogger(__name__)
+
+Event = tuple[str, str, str]
+
+
+@dataclass
+class _UnitState:
+    """Per-unit state fixed at the unit's reference frame."""
+
+    unit: UnitConfig
+    ids: list[str]  # references first, then measuring targets
+    n_ref: int
+    ref_seq: int | None = None
+    corners_ref: F64 = field(default_factory=lambda: np.zeros((0, 2, 2)))
+    sigma_ref: F64 = field(default_factory=lambda: np.zeros((0, 2, 2)))
+    centre_ref: F64 = field(default_factory=lambda: np.zeros((0, 2)))
+    sep_ref: F64 = field(default_factory=lambda: np.zeros((0, 2)))
+    s_mm_per_px: F64 = field(default_factory=lambda: np.zeros(0))
+    sxy_mm_per_px: F64 = field(default_factory=lambda: np.zeros((0, 2)))
+    gain: F64 = field(default_factory=lambda: np.zeros((0, 2)))
+    points_m: F64 = field(default_factory=lambda: np.zeros((0, 2, 3)))
+    ref_cov_m2: F64 = field(default_factory=lambda: np.zeros((0, 3, 3)))
+    fp_degenerate: str = ""
+    degenerate_reported: bool = False
+    R: F64 = field(default_factory=lambda: np.eye(3))
+    t: F64 = field(default_factory=lambda: np.zeros(3))
+    tilt_deg: float = float("nan")
+    tilt_mismatch: bool = False
+    haze_buf: F64 = field(default_factory=lambda: np.zeros((0, 0)))  # ring buffer (haze_window, 4 n_ref)
+    haze_count: int = 0  # rows filled (<= haze_window)
+    haze_next: int = 0  # next row to overwrite
+    haze_on: bool = False
+    paper_ops: dict[tuple[int, ...], paper.PaperOperator | str] = field(default_factory=dict)  # refs -> op or error
+    disagreeing: set[str] = field(default_factory=set)
+    missing_reported: bool = False
+    dz_hist: dict[str, _DzHistory] = field(default_factory=dict)  # id -> (t_s, dz_m, var) rows in the window
+
+
+class _DzHistory:
+    """The ``(t_s, dz_m, var_m2)`` rows of one target inside the out-of-plane window (a growable numpy FIFO)."""
+
+    def __init__(self, capacity: int = 64) -> None:
+        self.buf = np.empty((capacity, 3))
+        self.start = 0
+        self.end = 0
+
+    def append(self, t_s: float, dz_m: float, var_m2: float, t_min_s: float) -> None:
+        """Append one row, then drop the oldest rows while they are older than ``t_min_s``."""
+        if self.end == len(self.buf):
+            live = self.buf[self.start : self.end]
+            if self.start < len(self.buf) // 2:
+                self.buf = np.empty((2 * len(self.buf), 3))
+            self.buf[: len(live)] = live.copy()
+            self.start, self.end = 0, len(live)
+        self.buf[self.end] = (t_s, dz_m, var_m2)
+        self.end += 1
+        while self.start < self.end and self.buf[self.start, 0] < t_min_s:
+            self.start += 1
+
+    def rows(self) -> F64:
+        return self.buf[self.start : self.end]
+
+
+def smooth_dz(hist: deque[tuple[float, float, float]] | F64, t_s: float) -> tuple[float, float]:
+    """Causal local-linear fit of the out-of-plane series, evaluated at ``t_s`` (no lag for a linear trend).
+
+    Out-of-plane motion (along the bridge: thermal, longitudinal) is slow, while the per-frame estimate from the
+    corner separation is noisy (METHOD.md §4); the fit averages it over the window. ``hist`` holds
+    ``(t_s, dz_m, var_m2)`` rows (a sequence of tuples or an ``(m, 3)`` array). Returns (dz_m, variance m^2).
+    """
+    arr = hist if isinstance(hist, np.ndarray) else np.array(hist, dtype=np.float64)
+    ts, zs, vs = arr[:, 0], arr[:, 1], arr[:, 2]
+    good = np.isfinite(zs) & np.isfinite(vs) & (vs > 0)
+    ts, zs, vs = ts[good], zs[good], vs[good]
+    if len(ts) == 0:
+        return float("nan"), float("nan")
+    w = 1.0 / vs
+    if len(ts) < 3 or np.ptp(ts) <= 0:
+        z = float(np.sum(w * zs) / np.sum(w))
+        return z, float(1.0 / np.sum(w))
+    A = np.column_stack([np.ones_like(ts), ts - t_s])
+    N = A.T @ (A * w[:, None])
+    coef = np.linalg.solve(N, A.T @ (w * zs))
+    cov = np.linalg.inv(N)
+    return float(coef[0]), float(cov[0, 0])
+
+
+class Compensator:
+    """Scale factors, uncorrected displacement, paper and full-pose compensation, per unit, frame by frame.
+
+    Parameters
+    ----------
+    site : SiteConfig
+        Units, targets and ``compensation`` (method, also_compute, degenerate_ratio,
+        tilt_check_tolerance_deg, out_of_plane).
+    camera : CameraModel or None
+        The camera; ``site.camera.model()`` when None.
+    haze_window_frames : int
+        Rolling window of the haze indicator.
+    haze_threshold_mm : float
+        Reference jitter (standard deviation, mm) above which records are flagged ``HAZE``.
+    large_sigma_mm : float
+        ``LARGE_UNCERTAINTY`` when a corrected displacement's standard uncertainty (x or y) exceeds this.
+    use_doubtful : bool
+        Use DOUBTFUL observations as if OK (flagged ``TARGET_DOUBTFUL``); default False: NaN + flag.
+    """
+
+    def __init__(
+        self,
+        site: SiteConfig,
+        camera: CameraModel | None = None,
+        haze_window_frames: int = 30,
+        haze_threshold_mm: float = 0.2,
+        large_sigma_mm: float = 2.0,
+        use_doubtful: bool = False,
+    ) -> None:
+        self.site = site
+        self.camera = camera if camera is not None else site.camera.model()
+        comp = site.compensation
+        methods = [comp.method.value] + [m.value for m in comp.also_compute]
+        self.methods: list[str] = list(dict.fromkeys(methods))
+        self.degenerate_ratio = comp.degenerate_ratio
+        self.tilt_tolerance_deg = comp.tilt_check_tolerance_deg
+        self.out_of_plane = comp.out_of_plane
+        self.out_of_plane_window_s = comp.out_of_plane_window_s
+        self.primary = comp.method.value
+        self.haze_window = int(haze_window_frames)
+        self.haze_threshold_mm = float(haze_threshold_mm)
+        self.large_sigma_mm = float(large_sigma_mm)
+        self.use_doubtful = use_doubtful
+        self._role = {t.id: t.role.value for t in site.targets}
+        self._spacing = {t.id: t.pattern.corner_spacing_mm for t in site.targets}
+        self._target_state: dict[str, str] = {}
+        self.reset_reference()
+
+    # ------------------------------------------------------------------ state
+    def reset_reference(self) -> None:
+        """Forget every unit's reference frame; the next frame where a unit is complete becomes its reference."""
+        self._units = [
+            _UnitState(unit=u, ids=list(u.references) + list(u.measuring), n_ref=len(u.references))
+            for u in self.site.units
+        ]
+
+    @property
+    def reference_seq(self) -> dict[str, int | None]:
+        """Sequence number of each unit's reference frame (None while not yet set)."""
+        return {st.unit.id: st.ref_seq for st in self._units}
+
+    # ------------------------------------------------------------------ per frame
+    def process(self, obs: FrameObservations) -> FrameResult:
+        """Compensate one frame (see the module docstring)."""
+        events: list[Event] = []
+        states = {t.id: self._status(obs, t.id) for t in self.site.targets}
+        self._target_events(obs, states, events)
+        disp: list[Displacement] = []
+        motion: list[CameraMotion] = []
+        for st in self._units:
+            self._process_unit(st, obs, states, disp, motion, events)
+        for kind, subject, msg in events:
+            log.info("%s %s: %s", kind, subject, msg)
+        return FrameResult(seq=obs.seq, t_capture_ns=obs.t_capture_ns, displacements=disp, motion=motion, events=events)
+
+    def _status(self, obs: FrameObservations, tid: str) -> str:
+        o = obs.targets.get(tid)
+        if o is None or not o.usable:
+            return "lost"
+        return "doubtful" if o.status is TargetStatus.DOUBTFUL else "ok"
+
+    def _target_events(self, obs: FrameObservations, states: dict[str, str], events: list[Event]) -> None:
+        for t in self.site.targets:
+            new = states[t.id]
+            old = self._target_state.get(t.id)
+            if old is None:
+                self._target_state[t.id] = new if new != "lost" else "never"
+                continue
+            if old == "never":
+                if new != "lost":
+                    self._target_state[t.id] = new
+                continue
+            if new != old:
+                o = obs.targets.get(t.id)
+                status = o.status.name if o is not None else "MISSING"
+                if new == "lost":
+                    events.append(("target_lost", t.id, f"target {t.id} lost (status {status})"))
+                elif new == "doubtful":
+                    events.append(("target_doubtful", t.id, f"target {t.id} doubtful: not used"))
+                else:
+                    events.append(("target_recovered", t.id, f"target {t.id} recovered"))
+                self._target_state[t.id] = new
+
+    def _set_reference(self, st: _UnitState, obs: FrameObservations, events: list[Event]) -> None:
+        cam = self.camera
+        c = np.array([obs.targets[i].corners_xy_px for i in st.ids], dtype=np.float64)
+        sg = np.array([obs.targets[i].sigma_xy_px for i in st.ids], dtype=np.float64)
+        spacing = np.array([self._spacing[i] for i in st.ids])
+        st.ref_seq = obs.seq
+        st.corners_ref = c
+        st.sigma_ref = fullpose.clean_sigma_px(sg)
+        st.centre_ref = scale.target_centre_xy_px(c)
+        st.sep_ref = c[:, 1, :] - c[:, 0, :]
+        st.s_mm_per_px = np.array([scale.scale_factor_mm_per_px(c[k], spacing[k]) for k in range(len(st.ids))])
+        st.sxy_mm_per_px = np.array(
+            [scale.camera_scale_xy_mm_per_px(cam, c[k], spacing[k]) for k in range(len(st.ids))]
+        )
+        cc = self.site.camera
+        st.gain = paper.scheimpflug_gain(
+            st.centre_ref, cam.width_px, cam.height_px, cc.focal_length_mm, cc.pixel_pitch_um, cam.tau_y_rad
+        )
+        st.points_m = np.array([fullpose.reconstruct_targets(cam, c[k], spacing[k]) for k in range(len(st.ids))])
+        refs = list(range(st.n_ref))
+        ratio = fullpose.depth_spread_ratio(st.points_m[refs])
+        st.fp_degenerate = ""
+        if ratio < self.degenerate_ratio:
+            st.fp_degenerate = (
+                f"references' depths differ by {ratio:.4f} of their mean < degenerate_ratio {self.degenerate_ratio}"
+            )
+        st.ref_cov_m2 = fullpose.reference_covariance(cam, st.points_m, st.sigma_ref, refs, self.out_of_plane)
+        st.R, st.t = np.eye(3), np.zeros(3)
+        st.haze_buf = np.full((max(self.haze_window, 1), 4 * st.n_ref), np.nan)
+        st.haze_count = st.haze_next = 0
+        st.haze_on = False
+        st.paper_ops = {}
+        events.append(("reference_set", st.unit.id, f"unit {st.unit.id}: reference frame seq {obs.seq}"))
+        # tilt self-check on all usable targets of this frame
+        usable = [o for o in obs.targets.values() if o.usable and o.status is TargetStatus.OK]
+        if len(usable) >= 2:
+            est = tiltcheck.estimate_tilt(
+                cam,
+                np.array([o.corners_xy_px for o in usable]),
+                np.array([o.sigma_xy_px for o in usable]),
+                max_sigma_deg=self.tilt_tolerance_deg / 2.0,
+            )
+        else:
+            est = tiltcheck.TiltEstimate(np.nan, np.nan, len(usable), "fewer than two usable targets")
+        st.tilt_deg = est.tilt_deg
+        configured = float(np.rad2deg(cam.tau_y_rad))
+        if not np.isfinite(est.tau_y_deg):
+            events.append(("tilt_unchecked", st.unit.id, f"unit {st.unit.id}: tilt not checked: {est.reason}"))
+        elif tiltcheck.tilt_mismatch(est, cam, self.tilt_tolerance_deg):
+            st.tilt_mismatch = True
+            msg = (
+                f"unit {st.unit.id}: estimated tilt {est.tilt_deg:.2f} deg {est.direction} (+-{est.sigma_deg:.2f}) "
+                f"disagrees with configured {abs(configured):.2f} deg {'right' if configured >= 0 else 'left'} "
+                f"by more than {self.tilt_tolerance_deg:g} deg"
+            )
+            events.append(("tilt_mismatch", st.unit.id, msg))
+
+    def _process_unit(
+        self,
+        st: _UnitState,
+        obs: FrameObservations,
+        states: dict[str, str],
+        disp: list[Displacement],
+        motion: list[CameraMotion],
+        events: list[Event],
+    ) -> None:
+        n = len(st.ids)
+        state = [states[i] for i in st.ids]
+        if st.ref_seq is None:
+            if all(s != "lost" for s in state):
+                self._set_reference(st, obs, events)
+            else:
+                for k, tid in enumerate(st.ids):
+                    flags = int(DispFlag.REFERENCE_MISSING) | int(self._target_flag(state[k]))
+                    for m in self.methods:
+                        disp.append(self._nan_record(obs, st, tid, m, int(flags)))
+                return
+        valid = np.array([s == "ok" or (s == "doubtful" and self.use_doubtful) for s in state])
+        c = np.full((n, 2, 2), np.nan)
+        sig = np.full((n, 2, 2), np.nan)
+        for k, tid in enumerate(st.ids):
+            if valid[k]:
+                c[k] = obs.targets[tid].corners_xy_px
+                sig[k] = obs.targets[tid].sigma_xy_px
+        sig = fullpose.clean_sigma_px(sig)
+        base = np.array([int(self._target_flag(s)) for s in state])
+        if st.tilt_mismatch:
+            base |= int(DispFlag.TILT_MISMATCH)
+        # Eq. 2 and its uncertainty (current and reference image noise)
+        centre = scale.target_centre_xy_px(c)
+        raw = scale.uncorrected_displacement_mm(centre, st.centre_ref, st.s_mm_per_px)
+        sc_cur = np.sqrt(np.sum(sig**2, axis=1)) / 2.0
+        sc_ref = np.sqrt(np.sum(st.sigma_ref**2, axis=1)) / 2.0
+        sigma_raw = st.s_mm_per_px[:, None] * np.sqrt(sc_cur**2 + sc_ref**2)
+        refs_ok = [k for k in range(st.n_ref) if valid[k]]
+        if len(refs_ok) < 2 and not st.missing_reported:
+            events.append(
+                ("reference_missing", st.unit.id, f"unit {st.unit.id}: only {len(refs_ok)} usable reference(s)")
+            )
+            st.missing_reported = True
+        elif len(refs_ok) >= 2:
+            st.missing_reported = False
+        results: dict[str, tuple[F64, F64, F64, F64, int, F64]] = {}
+        for m in self.methods:
+            if m == CompensationMethod.none.value:
+                results[m] = (
+                    raw,
+                    sigma_raw,
+                    np.full(n, np.nan),
+                    np.column_stack([st.s_mm_per_px] * 2),
+                    0,
+                    np.zeros(n, dtype=int),
+                )
+            elif m == CompensationMethod.paper.value:
+                results[m] = self._paper(st, obs, raw, sigma_raw, refs_ok, motion, events)
+            else:
+                results[m] = self._full_pose(st, obs, c, sig, refs_ok, valid, motion, events)
+        self._haze(st, c, valid, results[self.primary][0], events)
+        if st.haze_on:
+            base |= int(DispFlag.HAZE)
+        raw_l = raw.tolist()
+        roles = [self._role[tid] for tid in st.ids]
+        nan = float("nan")
+        for m in self.methods:
+            d_mm, s_mm, dz_mm, sxy, uflags, tflags = results[m]
+            ok = valid & np.all(np.isfinite(d_mm), axis=1)
+            flags = base | uflags | tflags
+            if m != CompensationMethod.none.value:
+                with np.errstate(invalid="ignore"):
+                    large = ok & (np.fmax(s_mm[:, 0], s_mm[:, 1]) > self.large_sigma_mm)
+                flags = np.where(large, flags | int(DispFlag.LARGE_UNCERTAINTY), flags)
+            d_l, s_l, dz_l, sxy_l = d_mm.tolist(), s_mm.tolist(), dz_mm.tolist(), sxy.tolist()
+            for k, tid in enumerate(st.ids):
+                good = bool(ok[k])
+                disp.append(
+                    Displacement(
+                        seq=obs.seq,
+                        t_capture_ns=obs.t_capture_ns,
+                        target_id=tid,
+                        unit_id=st.unit.id,
+                        role=roles[k],
+                        method=m,
+                        raw_dx_mm=raw_l[k][0],
+                        raw_dy_mm=raw_l[k][1],
+                        dx_mm=d_l[k][0] if good else nan,
+                        dy_mm=d_l[k][1] if good else nan,
+                        dz_mm=dz_l[k] if good else nan,
+                        sigma_dx_mm=s_l[k][0] if good else nan,
+                        sigma_dy_mm=s_l[k][1] if good else nan,
+                        scale_x_mm_per_px=sxy_l[k][0],
+                        scale_y_mm_per_px=sxy_l[k][1],
+                        flags=int(flags[k]),
+                    )
+                )
+
+    # ------------------------------------------------------------------ methods
+    def _paper(
+        self,
+        st: _UnitState,
+        obs: FrameObservations,
+        raw: F64,
+        sigma_raw: F64,
+        refs_ok: list[int],
+        motion: list[CameraMotion],
+        events: list[Event],
+    ) -> tuple[F64, F64, F64, F64, int, F64]:
+        n = len(st.ids)
+        nan2 = np.full((n, 2), np.nan)
+        sxy = np.column_stack([st.s_mm_per_px] * 2)
+        tflags = np.zeros(n, dtype=int)
+        k_px = np.full(2, np.nan)
+        delta = np.full(2, np.nan)
+        out: tuple[F64, F64, F64, F64, int, F64]
+        if len(refs_ok) < 2:
+            out = (nan2, nan2, np.full(n, np.nan), sxy, int(DispFlag.REFERENCE_MISSING), tflags)
+        else:
+            key = tuple(refs_ok)
+            op = st.paper_ops.get(key)
+            if op is None:  # the operator depends only on the reference frame and the usable references
+                try:
+                    op = paper.paper_operator(st.s_mm_per_px, st.gain, refs_ok, self.degenerate_ratio, st.unit.id)
+                except paper.DegenerateUnitError as exc:
+                    op = str(exc)
+                st.paper_ops[key] = op
+            if isinstance(op, str):
+                if not st.degenerate_reported:
+                    events.append(("degenerate_unit", st.unit.id, f"paper method: {op}"))
+                    st.degenerate_reported = True
+                out = (nan2, nan2, np.full(n, np.nan), sxy, int(DispFlag.DEGENERATE_UNIT), tflags)
+            else:
+                m_mm, k_all, delta_all = paper.apply_paper(op, raw)
+                sm = paper.paper_sigma_from_operator(op, np.where(np.isfinite(sigma_raw), sigma_raw, 0.0))
+                k_px, delta = k_all[0], delta_all[0]
+                out = (m_mm[0], sm, np.full(n, np.nan), sxy, 0, tflags)
+        motion.append(
+            CameraMotion(
+                seq=obs.seq,
+                t_capture_ns=obs.t_capture_ns,
+                unit_id=st.unit.id,
+                method="paper",
+                delta_x_mm=float(delta[0]),
+                delta_y_mm=float(delta[1]),
+                delta_z_mm=float("nan"),
+                rot_x_deg=float("nan"),
+                rot_y_deg=float("nan"),
+                rot_z_deg=float("nan"),
+                k_x_px=float(k_px[0]),
+                k_y_px=float(k_px[1]),
+                reference_rms_px=float("nan"),
+                tilt_estimate_deg=st.tilt_deg,
+            )
+        )
+        return out
+
+    def _full_pose(
+        self,
+        st: _UnitState,
+        obs: FrameObservations,
+        c: F64,
+        sig: F64,
+        refs_ok: list[int],
+        valid: NDArray[np.bool_],
+        motion: list[CameraMotion],
+        events: list[Event],
+    ) -> tuple[F64, F64, F64, F64, int, F64]:
+        n = len(st.ids)
+        nan2 = np.full((n, 2), np.nan)
+        tflags = np.zeros(n, dtype=int)
+        uflags = 0
+        d_mm, s_mm, dz = nan2, nan2, np.full(n, np.nan)
+        centre = np.full(3, np.nan)
+        rot = np.full(3, np.nan)
+        rms = float("nan")
+        if len(refs_ok) < 2:
+            uflags = int(DispFlag.REFERENCE_MISSING)
+        elif st.fp_degenerate:
+            uflags = int(DispFlag.DEGENERATE_UNIT)
+            if not st.degenerate_reported:
+                events.append(("degenerate_unit", st.unit.id, f"unit {st.unit.id}, full pose: {st.fp_degenerate}"))
+                st.degenerate_reported = True
+        else:
+            est = fullpose.estimate_pose_robust(self.camera, st.points_m[refs_ok], c[refs_ok], sig[refs_ok], st.R, st.t)
+            rejected = {st.ids[refs_ok[j]] for j in est.rejected}
+            for rid in sorted(rejected - st.disagreeing):
+                events.append(
+                    (
+                        "reference_disagrees",
+                        rid,
+                        f"unit {st.unit.id}: reference {rid} disagrees with the others; rejected",
+                    )
+                )
+            if est.inconsistent and "*" not in st.disagreeing:
+                events.append(
+                    ("reference_disagrees", st.unit.id, f"unit {st.unit.id}: references inconsistent, none singled out")
+                )
+                rejected.add("*")
+            st.disagreeing = rejected
+            if rejected:
+                uflags |= int(DispFlag.REFERENCE_DISAGREES)
+            if not est.converged or est.inconsistent:
+                uflags |= int(DispFlag.LARGE_UNCERTAINTY)
+            if est.converged:
+                st.R, st.t = est.R_cam_from_world, est.t_cam_m
+            idx = np.flatnonzero(valid)
+            d, cov = fullpose.solve_target_displacement(
+                self.camera,
+                est.R_cam_from_world,
+                est.t_cam_m,
+                st.points_m[idx],
+                c[idx],
+                sig[idx],
+                est.cov,
+                self.out_of_plane,
+            )
+            if self.out_of_plane and self.out_of_plane_window_s > 0:
+                d, cov = self._smoothed_out_of_plane(st, obs, idx, d, cov, est, c, sig)
+            cov = cov + st.ref_cov_m2[idx]
+            d_mm = nan2.copy()
+            s_mm = nan2.copy()
+            d_mm[idx] = d[:, :2] * 1e3
+            s_mm[idx] = np.sqrt(np.stack([cov[:, 0, 0], cov[:, 1, 1]], axis=1)) * 1e3
+            dz[idx] = d[:, 2] * 1e3
+            for j in est.rejected:
+                tflags[refs_ok[j]] |= int(DispFlag.REFERENCE_DISAGREES)
+            centre = est.camera_centre_m * 1e3
+            rot = est.camera_rotation_deg
+            rms = est.rms_px
+        motion.append(
+            CameraMotion(
+                seq=obs.seq,
+                t_capture_ns=obs.t_capture_ns,
+                unit_id=st.unit.id,
+                method="full_pose",
+                delta_x_mm=float(centre[0]),
+                delta_y_mm=float(centre[1]),
+                delta_z_mm=float(centre[2]),
+                rot_x_deg=float(rot[0]),
+                rot_y_deg=float(rot[1]),
+                rot_z_deg=float(rot[2]),
+                k_x_px=float("nan"),
+                k_y_px=float("nan"),
+                reference_rms_px=rms,
+                tilt_estimate_deg=st.tilt_deg,
+            )
+        )
+        return d_mm, s_mm, dz, st.sxy_mm_per_px, uflags, tflags
+
+    # ------------------------------------------------------------------ helpers
+    def _smoothed_out_of_plane(
+        self,
+        st: _UnitState,
+        obs: FrameObservations,
+        idx: NDArray[np.intp],
+        d: F64,
+        cov: F64,
+        est: Any,
+        c: F64,
+        sig: F64,
+    ) -> tuple[F64, F64]:
+        """Replace the per-frame d_z by its causal local-linear fit over ``out_of_plane_window_s``; re-solve d_x, d_y."""
+        t_s = obs.t_capture_ns * 1e-9
+        dz_s = np.full(len(idx), np.nan)
+        var_s = np.full(len(idx), np.nan)
+        dz_l, var_l = d[:, 2].tolist(), cov[:, 2, 2].tolist()
+        for j, k in enumerate(idx):
+            tid = st.ids[k]
+            h = st.dz_hist.get(tid)
+            if h is None:
+                h = st.dz_hist[tid] = _DzHistory()
+            h.append(t_s, dz_l[j], var_l[j], t_s - self.out_of_plane_window_s)
+            dz_s[j], var_s[j] = smooth_dz(h.rows(), t_s)
+        ok = np.isfinite(dz_s)
+        if not np.any(ok):
+            return d, cov
+        dz_s[~ok] = d[~ok, 2]
+        var_s[~ok] = cov[~ok, 2, 2]
+        return fullpose.solve_target_displacement(
+            self.camera,
+            est.R_cam_from_world,
+            est.t_cam_m,
+            st.points_m[idx],
+            c[idx],
+            sig[idx],
+            est.cov,
+            True,
+            dz_fixed_m=dz_s,
+            dz_var_m2=var_s,
+        )
+
+    def _haze(self, st: _UnitState, c: F64, valid: NDArray[np.bool_], primary_mm: F64, events: list[Event]) -> None:
+        nr = st.n_ref
+        jit = st.s_mm_per_px[:nr, None] * ((c[:nr, 1] - c[:nr, 0]) - st.sep_ref[:nr]) / np.sqrt(2.0)
+        row = np.concatenate([jit, primary_mm[:nr]], axis=1)  # (n_ref, 4)
+        row[~valid[:nr]] = np.nan
+        st.haze_buf[st.haze_next] = row.reshape(-1)
+        st.haze_next = (st.haze_next + 1) % len(st.haze_buf)
+        st.haze_count = min(st.haze_count + 1, len(st.haze_buf))
+        if st.haze_count < max(3, self.haze_window // 2):
+            return
+        arr = st.haze_buf[: st.haze_count]
+        fin = np.isfinite(arr)
+        if fin.all():
+            stds = arr.std(axis=0).tolist()
+        else:
+            cols = np.flatnonzero(fin.sum(axis=0) >= 3)
+            stds = [float(np.std(arr[fin[:, j], j])) for j in cols]
+        metric = max(stds) if stds else float("nan")
+        on = bool(np.isfinite(metric) and metric > self.haze_threshold_mm)
+        if on and not st.haze_on:
+            events.append(
+                (
+                    "haze",
+                    st.unit.id,
+                    f"unit {st.unit.id}: reference jitter {metric:.3f} mm > {self.haze_threshold_mm:g} mm",
+                )
+            )
+        elif st.haze_on and not on:
+            events.append(("haze_cleared", st.unit.id, f"unit {st.unit.id}: reference jitter back to {metric:.3f} mm"))
+        st.haze_on = on
+
+    @staticmethod
+    def _target_flag(state: str) -> DispFlag:
+        if state == "lost":
+            return DispFlag.TARGET_LOST
+        if state == "doubtful":
+            return DispFlag.TARGET_DOUBTFUL
+        return DispFlag.OK
+
+    def _nan_record(self, obs: FrameObservations, st: _UnitState, tid: str, method: str, flags: int) -> Displacement:
+        nan = float("nan")
+        return Displacement(
+            seq=obs.seq,
+            t_capture_ns=obs.t_capture_ns,
+            target_id=tid,
+            unit_id=st.unit.id,
+            role=self._role[tid],
+            method=method,
+            raw_dx_mm=nan,
+            raw_dy_mm=nan,
+            dx_mm=nan,
+            dy_mm=nan,
+            dz_mm=nan,
+            sigma_dx_mm=nan,
+            sigma_dy_mm=nan,
+            scale_x_mm_per_px=nan,
+            scale_y_mm_per_px=nan,
+            flags=flags,
+        )

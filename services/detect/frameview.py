@@ -1,0 +1,121 @@
+"""Views of one camera frame: the whole image, or only the regions of interest capture sent (DESIGN.md).
+
+Both answer ``get(x0, y0, w, h)`` with the available part of a region in full-image pixel coordinates, so the
+tracker runs the same code on full frames (same host) and on region-of-interest frames (over a network).
+"""
+
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from bridgecam.schemas.regions import clip_region, cut_region
+
+Image = NDArray[np.generic]
+_ACCEPTED_DTYPES = (np.uint8, np.uint16, np.float32, np.float64)
+
+
+class FrameError(ValueError):
+    """A frame that cannot be processed (bad shape, dtype or content); the message says why."""
+
+
+class FrameShapeError(FrameError):
+    """A frame (or crop) whose size does not match the camera, or that is not a 2-D image."""
+
+
+class FrameDtypeError(FrameError):
+    """A frame whose pixel type is not uint8, uint16 or float (DN)."""
+
+
+def as_gray(image: object, what: str = "frame") -> Image:
+    """Validate an image and return it as a 2-D grey array (BGR and BGRA are converted; mono is not copied).
+
+    Accepted: 2-D uint8 / uint16 / float32 / float64 (DN), or (H, W, 3|4) uint8/uint16 BGR(A).
+
+    Raises
+    ------
+    FrameShapeError : not an array of 2 dimensions (or 3 with 3-4 channels), or empty.
+    FrameDtypeError : another pixel type (bool, signed int, complex, object, ...).
+    """
+    if not isinstance(image, np.ndarray):
+        raise FrameDtypeError(f"{what}: expected a numpy array, got {type(image).__name__}")
+    if image.dtype.type not in _ACCEPTED_DTYPES:
+        raise FrameDtypeError(f"{what}: pixel type {image.dtype} not accepted (uint8, uint16, float32, float64)")
+    if image.ndim == 3 and image.shape[2] in (3, 4) and image.dtype.type in (np.uint8, np.uint16):
+        code = cv2.COLOR_BGR2GRAY if image.shape[2] == 3 else cv2.COLOR_BGRA2GRAY
+        return cv2.cvtColor(np.ascontiguousarray(image), code)
+    if image.ndim != 2:
+        raise FrameShapeError(f"{what}: expected a 2-D mono (or HxWx3 BGR) image, got shape {image.shape}")
+    if image.shape[0] == 0 or image.shape[1] == 0:
+        raise FrameShapeError(f"{what}: empty image {image.shape}")
+    return image
+
+
+@runtime_checkable
+class FrameView(Protocol):
+    """What the tracker needs from a frame."""
+
+    @property
+    def shape_hw(self) -> tuple[int, int]:
+        """Full-frame (height, width), px."""
+        ...
+
+    def get(self, x0: int, y0: int, w: int, h: int) -> tuple[Image, tuple[int, int]] | None:
+        """The available part of region ``(x0, y0, w, h)`` and its top-left full-image pixel, or None."""
+        ...
+
+
+class FullFrame:
+    """A whole frame; ``get`` returns views (no copies)."""
+
+    def __init__(self, image: object) -> None:
+        self.image = as_gray(image)
+
+    @property
+    def shape_hw(self) -> tuple[int, int]:
+        return (int(self.image.shape[0]), int(self.image.shape[1]))
+
+    def get(self, x0: int, y0: int, w: int, h: int) -> tuple[Image, tuple[int, int]] | None:
+        return cut_region(self.image, (x0, y0, w, h))
+
+
+class RoiFrame:
+    """The crops capture sends in region-of-interest mode: ``[(x0, y0, array), ...]`` in full-image px.
+
+    ``get`` answers from the one crop that holds the largest part of the requested region.
+    """
+
+    def __init__(self, crops: list[tuple[int, int, object]], shape_hw: tuple[int, int]) -> None:
+        self._shape = (int(shape_hw[0]), int(shape_hw[1]))
+        self.crops: list[tuple[int, int, Image]] = []
+        for k, (x0, y0, arr) in enumerate(crops):
+            a = as_gray(arr, f"crop {k}")
+            if x0 < 0 or y0 < 0 or x0 + a.shape[1] > self._shape[1] or y0 + a.shape[0] > self._shape[0]:
+                raise FrameShapeError(
+                    f"crop {k}: {a.shape[1]}x{a.shape[0]} at ({x0}, {y0}) extends outside the "
+                    f"{self._shape[1]}x{self._shape[0]} frame"
+                )
+            self.crops.append((int(x0), int(y0), a))
+
+    @property
+    def shape_hw(self) -> tuple[int, int]:
+        return self._shape
+
+    def get(self, x0: int, y0: int, w: int, h: int) -> tuple[Image, tuple[int, int]] | None:
+        best: tuple[int, tuple[int, int, int, int, int]] | None = None
+        for k, (cx, cy, a) in enumerate(self.crops):
+            c = clip_region((x0 - cx, y0 - cy, w, h), (a.shape[0], a.shape[1]))
+            if c is None:
+                continue
+            xa, ya, xb, yb = c
+            area = (xb - xa) * (yb - ya)
+            if best is None or area > best[0]:
+                best = (area, (k, xa, ya, xb, yb))
+        if best is None:
+            return None
+        k, xa, ya, xb, yb = best[1]
+        cx, cy, a = self.crops[k]
+        return a[ya:yb, xa:xb], (cx + xa, cy + ya)

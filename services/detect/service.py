@@ -1,0 +1,79 @@
+"""detect service: full frames or ROI frames in, corner observations and ROI requests out.
+
+The numbers come from :class:`bridgecam.detect.tracker.Tracker`, the same core ``bridgecam process``
+runs. A frame of the wrong size or dtype is rejected (counted, logged, an event); it never stops the service.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+
+from bridgecam.common.runtime import Message
+from bridgecam.common.svcargs import EXIT_CONFIG, add_service_arguments, load_site_or_exit, make_service
+from bridgecam.detect.frameview import FrameError, FullFrame, RoiFrame
+from bridgecam.detect.tracker import Tracker
+from bridgecam.schemas import messages
+from bridgecam.schemas.codec import MessageError
+
+log = logging.getLogger("bridgecam.detect")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_service_arguments(p)
+
+
+def run(args: argparse.Namespace) -> int:
+    site = load_site_or_exit(args.site)
+    if site is None:
+        return EXIT_CONFIG
+    tracker = Tracker(site)
+    bridge, camera = site.bridge, site.camera.id
+    shape_hw = (site.camera.height_px, site.camera.width_px)
+    with make_service("detect", site, args) as svc:
+        corners_pub = svc.publisher("corners")
+        requests_pub = svc.publisher("roi_requests")
+        last_state: dict[str, str] = {}
+
+        def handle(view: FullFrame | RoiFrame, seq: int, t_capture_ns: int) -> None:
+            obs = tracker.process(view, seq, t_capture_ns)
+            corners_pub.put(messages.corners_table(obs, bridge, camera))
+            reqs = [messages.RoiRequest(seq + 1, tid, x0, y0, w, h) for (tid, x0, y0, w, h) in tracker.rois()]
+            if reqs:
+                requests_pub.put(messages.roi_request_batch(reqs))
+            state = tracker.state()
+            for tid, st in state.items():
+                if last_state.get(tid) != st:
+                    log.info("target %s: %s (frame %d)", tid, st, seq)
+            last_state.update(state)
+
+        def on_frame(msg: Message) -> None:
+            info = messages.frame_info(msg.batch)
+            if (info.height, info.width) != shape_hw:
+                raise MessageError(
+                    "bad_content",
+                    f"frame {info.seq} is {info.width}x{info.height}, the site's camera is {shape_hw[1]}x{shape_hw[0]}",
+                )
+            try:
+                view = FullFrame(messages.image_from_frame(msg.batch))
+            except FrameError as exc:  # wrong dtype or channels: a rejected message, counted, not a crash
+                raise MessageError("bad_content", f"frame {info.seq}: {exc}") from None
+            handle(view, info.seq, info.t_capture_ns)
+
+        def on_rois(msg: Message) -> None:
+            rf = messages.roi_frame_from_batch(msg.batch)
+            if (rf.frame_height, rf.frame_width) != shape_hw:
+                raise MessageError(
+                    "bad_content",
+                    f"ROI frame {rf.seq} is from a {rf.frame_width}x{rf.frame_height} frame, the site's camera is "
+                    f"{shape_hw[1]}x{shape_hw[0]}",
+                )
+            try:
+                view = RoiFrame([(c.x0, c.y0, c.pixels) for c in rf.crops], shape_hw)
+            except FrameError as exc:  # a crop outside the frame
+                raise MessageError("bad_content", f"ROI frame {rf.seq}: {exc}") from None
+            handle(view, rf.seq, rf.t_capture_ns)
+
+        svc.subscribe("frames", on_frame)
+        svc.subscribe("rois", on_rois)
+        return svc.run()

@@ -1,0 +1,411 @@
+"""Follow every target of a site from frame to frame and localise its two X-corners (DESIGN.md: detect).
+
+Per target: acquire (configured search region / approximate position, else the whole frame), then track with a
+constant-velocity prediction and one batched, warm-started corner fit of all targets' corners
+(:func:`.xcorner.fit_xcorner_patches`). A fit that fails, or gives corners whose spacing, polarity or baseline
+disagree with the reference, triggers a search of a larger region (:func:`.acquire.acquire_target`) and a
+refit, so a jump of tens of pixels is survived. A target that is not found is LOST (NaN, never the last value)
+and searched for in every following frame; a target whose prediction leaves the image is OUT_OF_IMAGE; a
+located target below the quality thresholds of ``site.detect`` is DOUBTFUL.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from bridgecam.detect.acquire import acquire_target, find_all_targets
+from bridgecam.detect.frameview import FrameShapeError, FrameView, FullFrame
+from bridgecam.detect.xcorner import CornerFit, auto_half_window_px, fit_xcorner_patches
+from bridgecam.schemas.site import SiteConfig, TargetConfig
+from bridgecam.schemas.types import FrameObservations, TargetObservation, TargetStatus
+
+F64 = NDArray[np.float64]
+log = logging.getLogger(__name__)
+
+SPACING_TOLERANCE = 0.2  # corner spacing must stay within 20 % of the reference spacing
+MAX_BASELINE_TURN_RAD = math.radians(10.0)  # baseline direction change vs the reference
+APPROX_SEARCH_HALF_PX = 300  # half-size of the first search around approx_xy_px when no region is configured
+MAX_LOCATED_SIGMA_PX = 1.0  # a fit with a larger uncertainty is not a located corner at all
+_VELOCITY_GAIN = 0.7  # weight of the newest velocity measurement (alpha-beta style smoothing)
+
+
+@dataclass
+class _Track:
+    cfg: TargetConfig
+    status: TargetStatus = TargetStatus.NOT_ACQUIRED
+    corners: F64 | None = None  # last located corners (2, 2)
+    velocity: F64 = field(default_factory=lambda: np.zeros((2, 2)))  # px per frame
+    last_seq: int | None = None
+    ref_spacing_px: float | None = None
+    ref_angle_rad: float | None = None
+    fit: CornerFit | None = None  # last converged fit (warm start)
+    search_region: tuple[int, int, int, int] | None = None  # region searched while lost / not acquired
+
+    @property
+    def tracking(self) -> bool:
+        return self.status in (TargetStatus.OK, TargetStatus.DOUBTFUL) and self.corners is not None
+
+
+def _bbox_region(
+    corners: F64, margin_x: float, margin_y: float, shape_hw: tuple[int, int]
+) -> tuple[int, int, int, int]:
+    """(x0, y0, w, h) around the corners, clipped to the image."""
+    x0 = int(math.floor(np.min(corners[:, 0]) - margin_x))
+    x1 = int(math.ceil(np.max(corners[:, 0]) + margin_x)) + 1
+    y0 = int(math.floor(np.min(corners[:, 1]) - margin_y))
+    y1 = int(math.ceil(np.max(corners[:, 1]) + margin_y)) + 1
+    x0, y0 = max(0, x0), max(0, y0)
+    x1, y1 = min(shape_hw[1], x1), min(shape_hw[0], y1)
+    return x0, y0, max(0, x1 - x0), max(0, y1 - y0)
+
+
+class Tracker:
+    """Acquire and follow the targets of one camera (METHOD.md §1, §6).
+
+    Parameters
+    ----------
+    site : SiteConfig
+        Uses ``site.targets`` (``approx_xy_px``, ``search_region_px``), ``site.detect`` (``half_window_px``,
+        ``search_margin_px``, ``min_contrast_dn``, ``max_sigma_px``) and the camera's image size.
+    """
+
+    def __init__(self, site: SiteConfig) -> None:
+        self.site = site
+        self.shape_hw = (int(site.camera.height_px), int(site.camera.width_px))
+        self.detect = site.detect
+        self._tracks: dict[str, _Track] = {t.id: _Track(cfg=t) for t in site.targets}
+
+    # ------------------------------------------------------------------ public API
+    def process(self, frame: FrameView | NDArray[np.generic], seq: int, t_capture_ns: int) -> FrameObservations:
+        """Locate every target in one frame.
+
+        Parameters
+        ----------
+        frame : FrameView (FullFrame / RoiFrame) or a bare 2-D image (wrapped in FullFrame).
+        seq : frame sequence number (the constant-velocity prediction scales with its increments).
+        t_capture_ns : capture time stamp, passed through.
+
+        Raises
+        ------
+        FrameShapeError : the frame's size differs from the camera's, or it is not a 2-D image.
+        FrameDtypeError : unsupported pixel type.
+        """
+        if not isinstance(frame, FullFrame) and isinstance(frame, np.ndarray):
+            frame = FullFrame(frame)
+        if not isinstance(frame, FrameView):
+            raise FrameShapeError(f"expected a FrameView or a 2-D image, got {type(frame).__name__}")
+        if tuple(frame.shape_hw) != self.shape_hw:
+            raise FrameShapeError(
+                f"frame is {frame.shape_hw[1]}x{frame.shape_hw[0]} px but camera "
+                f"'{self.site.camera.id}' is {self.shape_hw[1]}x{self.shape_hw[0]} px"
+            )
+        obs: dict[str, TargetObservation] = {}
+        tracked = [tr for tr in self._tracks.values() if tr.tracking]
+        self._track_batch(frame, seq, tracked, obs)
+        for tr in self._tracks.values():
+            if tr.cfg.id not in obs:
+                self._search(frame, seq, tr, obs)
+        self._auto_acquire(frame, seq, obs)
+        for tr in self._tracks.values():
+            if tr.cfg.id not in obs:  # not found anywhere
+                obs[tr.cfg.id] = TargetObservation(tr.cfg.id, tr.status)
+        ordered = {t.id: obs[t.id] for t in self.site.targets}
+        return FrameObservations(seq=seq, t_capture_ns=t_capture_ns, targets=ordered)
+
+    def rois(self) -> list[tuple[str, int, int, int, int]]:
+        """Regions ``(target_id, x0, y0, w, h)`` wanted from capture for the next frame (clipped to the image).
+
+        A tracked target asks for its two corner-fit windows around the predicted corners plus ``roi_margin_px``
+        (a larger jump costs one frame: the target is LOST, then found again in its search region); a lost target
+        for its search region; a target never acquired and without a configured
+        position for the whole frame.
+        """
+        out: list[tuple[str, int, int, int, int]] = []
+        for tr in self._tracks.values():
+            if tr.tracking and tr.corners is not None and tr.ref_spacing_px is not None:
+                pred = tr.corners + tr.velocity
+                m = self._half_window(tr.ref_spacing_px) + 2 + self.detect.roi_margin_px
+                region = _bbox_region(pred, m, m, self.shape_hw)
+            else:
+                region = self._search_region(tr)
+            if region[2] > 0 and region[3] > 0:
+                out.append((tr.cfg.id, *region))
+        return out
+
+    def state(self) -> dict[str, str]:
+        """Current status name of every target."""
+        return {tid: tr.status.name for tid, tr in self._tracks.items()}
+
+    # ------------------------------------------------------------------ internals
+    def _half_window(self, spacing_px: float) -> int:
+        if self.detect.half_window_px is not None:
+            return int(self.detect.half_window_px)
+        return auto_half_window_px(spacing_px)
+
+    def _track_batch(self, frame: FrameView, seq: int, tracks: list[_Track], obs: dict[str, TargetObservation]) -> None:
+        """Predict, then fit every tracked target's corners in one batch per window size."""
+        if not tracks:
+            return
+        groups: dict[int, list[tuple[_Track, F64]]] = {}
+        H, W = self.shape_hw
+        for tr in tracks:
+            assert tr.corners is not None and tr.ref_spacing_px is not None
+            dseq = max(1, seq - (tr.last_seq if tr.last_seq is not None else seq - 1))
+            pred = tr.corners + tr.velocity * dseq
+            R = self._half_window(tr.ref_spacing_px)
+            if (
+                np.any(pred[:, 0] < R)
+                or np.any(pred[:, 0] > W - 1 - R)
+                or np.any(pred[:, 1] < R)
+                or np.any(pred[:, 1] > H - 1 - R)
+            ):
+                self._set_out_of_image(tr, pred, obs)
+                continue
+            groups.setdefault(R, []).append((tr, pred))
+        for R, items in groups.items():
+            size = 2 * R + 1
+            n = 2 * len(items)
+            patches = np.empty((n, size, size))
+            origins = np.empty((n, 2), dtype=np.int64)
+            valid = np.zeros(n, dtype=bool)
+            guesses = np.empty((n, 2))
+            inits: list[CornerFit] = []
+            for k, (tr, pred) in enumerate(items):
+                inits.append(tr.fit if tr.fit is not None and len(tr.fit) == 2 else CornerFit.empty(2))
+                for c in range(2):
+                    i = 2 * k + c
+                    o = np.rint(pred[c]).astype(np.int64) - R
+                    origins[i] = o
+                    guesses[i] = pred[c]
+                    got = frame.get(int(o[0]), int(o[1]), size, size)
+                    if got is not None and got[0].shape == (size, size):
+                        patches[i] = got[0]
+                        valid[i] = True
+                    else:
+                        patches[i] = 0.0
+            fit = fit_xcorner_patches(patches, origins, guesses, init=CornerFit.concatenate(inits), valid=valid)
+            for k, (tr, pred) in enumerate(items):
+                f = fit.take([2 * k, 2 * k + 1])
+                if self._consistent(tr, f, pred):
+                    self._accept(tr, f, seq, obs, jumped=False)
+                else:
+                    self._jump_search(frame, seq, tr, pred, obs)
+
+    def _consistent(self, tr: _Track, f: CornerFit, pred: F64 | None) -> bool:
+        """Both corners converged, left -1 / right +1 polarity, spacing and baseline as at acquisition."""
+        if not np.all(f.converged) or f.polarity[0] != -1 or f.polarity[1] != 1:
+            return False
+        # a flat (occluded) window can "converge" to a vanishing corner: demand a real contrast and a finite,
+        # sub-pixel uncertainty (DOUBTFUL is for located corners of poor quality, not for absent ones)
+        if np.any(f.contrast_dn < 0.5 * self.detect.min_contrast_dn):
+            return False
+        if not np.all(f.sigma_xy_px < MAX_LOCATED_SIGMA_PX):
+            return False
+        v = f.xy_px[1] - f.xy_px[0]
+        d = float(np.hypot(v[0], v[1]))
+        if tr.ref_spacing_px is not None and abs(d - tr.ref_spacing_px) > SPACING_TOLERANCE * tr.ref_spacing_px:
+            return False
+        if tr.ref_angle_rad is not None:
+            turn = abs((math.atan2(v[1], v[0]) - tr.ref_angle_rad + math.pi) % (2 * math.pi) - math.pi)
+            if turn > MAX_BASELINE_TURN_RAD:
+                return False
+        if pred is not None and tr.ref_spacing_px is not None:
+            # the fit may not wander off to a different structure (it cannot leave its window anyway)
+            gate = max(0.25 * tr.ref_spacing_px, float(self._half_window(tr.ref_spacing_px)))
+            if float(np.max(np.hypot(*(f.xy_px - pred).T))) > gate:
+                return False
+        return True
+
+    def _fit_region(self, frame: FrameView, tr: _Track, corners: F64, init: CornerFit | None) -> CornerFit:
+        """Fit two corners on the frame (windows fetched one by one; used after acquisition)."""
+        D = float(np.hypot(*(corners[1] - corners[0]))) if tr.ref_spacing_px is None else tr.ref_spacing_px
+        R = self._half_window(D)
+        size = 2 * R + 1
+        patches = np.zeros((2, size, size))
+        origins = np.rint(corners).astype(np.int64) - R
+        valid = np.zeros(2, dtype=bool)
+        for c in range(2):
+            got = frame.get(int(origins[c, 0]), int(origins[c, 1]), size, size)
+            if got is not None and got[0].shape == (size, size):
+                patches[c] = got[0]
+                valid[c] = True
+        fit = fit_xcorner_patches(patches, origins, corners, init=init, max_iter=20, valid=valid)
+        # recentre once if the fit moved off its window centre (acquisition positions are rough)
+        if np.all(fit.converged) and np.any(np.abs(fit.xy_px - (origins + R)) > 1.0):
+            return self._fit_region_once(frame, fit, R)
+        return fit
+
+    def _fit_region_once(self, frame: FrameView, prev: CornerFit, R: int) -> CornerFit:
+        size = 2 * R + 1
+        origins = np.rint(prev.xy_px).astype(np.int64) - R
+        patches = np.zeros((2, size, size))
+        valid = np.zeros(2, dtype=bool)
+        for c in range(2):
+            got = frame.get(int(origins[c, 0]), int(origins[c, 1]), size, size)
+            if got is not None and got[0].shape == (size, size):
+                patches[c] = got[0]
+                valid[c] = True
+        return fit_xcorner_patches(patches, origins, prev.xy_px, init=prev, max_iter=20, valid=valid)
+
+    def _acquire_in(
+        self, frame: FrameView, tr: _Track, region: tuple[int, int, int, int], approx: F64 | None
+    ) -> CornerFit | None:
+        """Acquire in a region of the frame, refine, check consistency; the fit or None."""
+        got = frame.get(*region)
+        if got is None or min(got[0].shape) < 16:
+            return None
+        img, origin = got
+        corners, _score = acquire_target(
+            img,
+            tr.ref_spacing_px,
+            None,
+            None if approx is None else (float(approx[0]), float(approx[1])),
+            origin_xy_px=origin,
+            min_contrast_dn=self.detect.min_contrast_dn,
+            refine=False,
+        )
+        if corners is None:
+            return None
+        f = self._fit_region(frame, tr, corners, None)
+        if not self._consistent(tr, f, None):
+            return None
+        return f
+
+    def _jump_search(
+        self, frame: FrameView, seq: int, tr: _Track, pred: F64, obs: dict[str, TargetObservation]
+    ) -> None:
+        assert tr.ref_spacing_px is not None
+        m = tr.ref_spacing_px + self.detect.search_margin_px
+        around = pred if tr.corners is None else np.vstack([pred, tr.corners])  # prediction and last position
+        region = _bbox_region(around, m, m, self.shape_hw)
+        f = self._acquire_in(frame, tr, region, pred.mean(axis=0))
+        if f is None:
+            self._set_lost(tr, region, obs)
+            return
+        log.info("target %s re-located by search (jump of %.1f px)", tr.cfg.id, float(np.max(np.abs(f.xy_px - pred))))
+        self._accept(tr, f, seq, obs, jumped=True)
+
+    def _search_region(self, tr: _Track) -> tuple[int, int, int, int]:
+        if tr.search_region is not None:
+            return tr.search_region
+        cfg = tr.cfg
+        if cfg.search_region_px is not None:
+            return tuple(int(v) for v in cfg.search_region_px)  # type: ignore[return-value]
+        if cfg.approx_xy_px is not None:
+            a = np.asarray(cfg.approx_xy_px, dtype=np.float64)[None]
+            return _bbox_region(a, APPROX_SEARCH_HALF_PX, APPROX_SEARCH_HALF_PX, self.shape_hw)
+        return (0, 0, self.shape_hw[1], self.shape_hw[0])
+
+    def _has_hint(self, tr: _Track) -> bool:
+        return tr.search_region is not None or tr.cfg.search_region_px is not None or tr.cfg.approx_xy_px is not None
+
+    def _search(self, frame: FrameView, seq: int, tr: _Track, obs: dict[str, TargetObservation]) -> None:
+        """Acquire a target that is not tracked (never acquired, lost or out of the image)."""
+        if not self._has_hint(tr):
+            return  # handled by the whole-frame acquisition
+        region = self._search_region(tr)
+        approx = None
+        if tr.corners is not None:
+            approx = tr.corners.mean(axis=0)
+        elif tr.cfg.approx_xy_px is not None:
+            approx = np.asarray(tr.cfg.approx_xy_px, dtype=np.float64)
+        f = self._acquire_in(frame, tr, region, approx)
+        if f is None:
+            if tr.status is TargetStatus.OUT_OF_IMAGE:
+                obs[tr.cfg.id] = TargetObservation(tr.cfg.id, TargetStatus.OUT_OF_IMAGE)
+                return
+            if tr.status is not TargetStatus.NOT_ACQUIRED:
+                tr.status = TargetStatus.LOST
+            obs[tr.cfg.id] = TargetObservation(tr.cfg.id, tr.status)
+            return
+        log.info("target %s acquired at %s", tr.cfg.id, np.round(f.xy_px, 1).tolist())
+        self._accept(tr, f, seq, obs, jumped=True)
+
+    def _auto_acquire(self, frame: FrameView, seq: int, obs: dict[str, TargetObservation]) -> None:
+        """Whole-frame acquisition for targets with no configured position.
+
+        Found targets not claimed by another track are assigned in configuration order, in reading order
+        (columns one spacing wide from left to right, top to bottom within a column).
+        """
+        pending = [tr for tr in self._tracks.values() if tr.cfg.id not in obs and not self._has_hint(tr)]
+        if not pending:
+            return
+        got = frame.get(0, 0, self.shape_hw[1], self.shape_hw[0])
+        if got is None:
+            return
+        img, origin = got
+        found = find_all_targets(img, None, min_contrast_dn=self.detect.min_contrast_dn, refine=False)
+        taken = [tr.corners for tr in self._tracks.values() if tr.corners is not None and tr.cfg.id in obs]
+        free: list[F64] = []
+        for c in found:
+            c = c + origin
+            D = float(np.hypot(*(c[1] - c[0])))
+            if any(float(np.min(np.hypot(*(c - t).T))) < 0.5 * D for t in taken if t is not None):
+                continue
+            free.append(c)
+        # reading order: left to right by plate columns (one spacing wide), top to bottom within a column
+        free.sort(key=lambda c: (round(float(c[:, 0].mean()) / float(np.hypot(*(c[1] - c[0])))), float(c[:, 1].mean())))
+        for tr in pending:
+            for k, c in enumerate(free):
+                f = self._fit_region(frame, tr, c, None)
+                if self._consistent(tr, f, None):
+                    free.pop(k)
+                    self._accept(tr, f, seq, obs, jumped=True)
+                    break
+
+    def _accept(self, tr: _Track, f: CornerFit, seq: int, obs: dict[str, TargetObservation], jumped: bool) -> None:
+        xy = f.xy_px.copy()
+        v = xy[1] - xy[0]
+        if tr.ref_spacing_px is None:
+            tr.ref_spacing_px = float(np.hypot(v[0], v[1]))
+            tr.ref_angle_rad = math.atan2(v[1], v[0])
+        if tr.tracking and tr.corners is not None and tr.last_seq is not None:
+            # also after a jump search: a step then decays out of the velocity within a few frames, while fast
+            # steady motion is picked up (and a target heading out of the image is seen to leave it)
+            dseq = max(1, seq - tr.last_seq)
+            meas = (xy - tr.corners) / dseq
+            tr.velocity = _VELOCITY_GAIN * meas + (1.0 - _VELOCITY_GAIN) * tr.velocity
+        else:
+            tr.velocity = np.zeros((2, 2))
+        tr.corners = xy
+        tr.last_seq = seq
+        tr.fit = f
+        tr.search_region = None
+        doubtful = bool(
+            np.any(f.contrast_dn < self.detect.min_contrast_dn) or np.any(f.sigma_xy_px > self.detect.max_sigma_px)
+        )
+        tr.status = TargetStatus.DOUBTFUL if doubtful else TargetStatus.OK
+        obs[tr.cfg.id] = TargetObservation(
+            target_id=tr.cfg.id,
+            status=tr.status,
+            corners_xy_px=xy,
+            sigma_xy_px=f.sigma_xy_px.copy(),
+            contrast_dn=f.contrast_dn.copy(),
+            blur_px=f.blur_px.copy(),
+            residual_dn=f.residual_dn.copy(),
+        )
+
+    def _set_lost(self, tr: _Track, region: tuple[int, int, int, int], obs: dict[str, TargetObservation]) -> None:
+        log.info("target %s lost", tr.cfg.id)
+        tr.status = TargetStatus.LOST
+        tr.velocity = np.zeros((2, 2))
+        tr.fit = None
+        tr.search_region = region
+        obs[tr.cfg.id] = TargetObservation(tr.cfg.id, TargetStatus.LOST)
+
+    def _set_out_of_image(self, tr: _Track, pred: F64, obs: dict[str, TargetObservation]) -> None:
+        log.info("target %s predicted outside the image", tr.cfg.id)
+        tr.status = TargetStatus.OUT_OF_IMAGE
+        tr.velocity = np.zeros((2, 2))
+        tr.fit = None
+        assert tr.ref_spacing_px is not None
+        m = tr.ref_spacing_px + self.detect.search_margin_px
+        H, W = self.shape_hw
+        clipped = np.column_stack([np.clip(pred[:, 0], 0, W - 1), np.clip(pred[:, 1], 0, H - 1)])
+        tr.search_region = _bbox_region(clipped, m, m, self.shape_hw)
+        obs[tr.cfg.id] = TargetObservation(tr.cfg.id, TargetStatus.OUT_OF_IMAGE)

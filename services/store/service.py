@@ -1,0 +1,218 @@
+"""store service: journals every record stream it receives, commits Parquet files, answers history queries.
+
+Journal first (an fsynced Arrow IPC segment per stream and source), then Parquet (``ParquetSink``: Hive
+partitions, deterministic names, idempotent), on a local path or an S3-compatible bucket. A Zenoh queryable on
+``bridgecam/<bridge>/<camera>/history`` answers ``?stream=displacements;target=T3;from=<ns>;to=<ns>;limit=N``
+with Arrow IPC messages of the stream's schema.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+import zenoh
+
+from bridgecam.common.runtime import QOS, Message, Service, zenoh_encoding
+from bridgecam.common.svcargs import EXIT_CONFIG, add_service_arguments, load_site_or_exit, make_service
+from bridgecam.schemas import messages
+from bridgecam.schemas.codec import encode
+from bridgecam.store.fs import filesystem_for
+from bridgecam.store.history import query_history
+from bridgecam.store.journal import Journal, parse_segment_name
+from bridgecam.store.parquet_sink import ParquetSink
+
+log = logging.getLogger("bridgecam.store")
+
+STREAMS = ("corners", "displacements", "motion", "events", "health")
+REPLY_ROWS = 50_000
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_service_arguments(p)
+    p.add_argument("--root", default="data/store", help="store root: a local path or s3://bucket/prefix")
+    p.add_argument(
+        "--journal", default=None, help="local journal directory (default <root>/../journal or ./data/journal)"
+    )
+    p.add_argument("--commit-s", type=float, default=10.0, help="commit journal segments to Parquet this often")
+    p.add_argument("--fsync", choices=["always", "interval"], default="interval", help="journal fsync policy")
+    p.add_argument("--s3-endpoint", default=None, help="S3-compatible endpoint, e.g. http://127.0.0.1:9000")
+    p.add_argument("--s3-region", default=None)
+    p.add_argument("--s3-access-key", default=None, help="(default: $AWS_ACCESS_KEY_ID)")
+    p.add_argument("--s3-secret-key", default=None, help="(default: $AWS_SECRET_ACCESS_KEY)")
+    p.add_argument("--streams", default=",".join(STREAMS), help="comma-separated record streams to store")
+
+
+class Store:
+    """Journals per (stream, source) + one Parquet sink; pure of Zenoh so it is driven by the service."""
+
+    def __init__(self, sink: ParquetSink, journal_dir: Path, fsync: str) -> None:
+        self.sink = sink
+        self.dir = journal_dir
+        self.fsync = fsync
+        self.journals: dict[tuple[str, str], Journal] = {}
+        self.rows = 0
+        self.lock = threading.Lock()
+
+    def recover(self) -> None:
+        """Seal segments a crashed run left open, then commit every sealed segment (nothing accepted is lost)."""
+        self.dir.mkdir(parents=True, exist_ok=True)
+        for p in sorted(self.dir.iterdir()):
+            parsed = parse_segment_name(p.name)
+            if parsed is None:
+                continue
+            stream, source, _segno, sealed = parsed
+            if not sealed and (stream, source) not in self.journals:
+                j = Journal(self.dir, stream, source)
+                if j.recovery.torn_bytes:
+                    log.warning("journal %s/%s: recovered with a torn tail: %s", stream, source, j.recovery)
+                j.seal()
+                j.close()
+        rep = self.sink.commit_pending(self.dir)
+        log.info("startup: committed pending journal segments: %s", rep)
+
+    def append(self, stream: str, source: str, batch: pa.RecordBatch) -> None:
+        with self.lock:
+            key = (stream, source)
+            j = self.journals.get(key)
+            if j is None:
+                j = self.journals[key] = Journal(self.dir, stream, source, fsync=self.fsync, roll_seconds=3600)
+            j.append(batch)
+            self.rows += batch.num_rows
+
+    def commit(self) -> None:
+        with self.lock:
+            for j in self.journals.values():
+                j.sync_if_due()
+                if j.open_segment is not None:
+                    j.seal()
+                self.sink.commit_sealed(j)
+
+    def close(self) -> None:
+        with self.lock:
+            for j in self.journals.values():
+                self.sink.flush(j)
+                j.close()
+
+
+def parse_parameters(text: str) -> dict[str, str]:
+    out: dict[str, str] = {}
+    for part in text.split(";") if text else []:
+        if not part:
+            continue
+        k, _, v = part.partition("=")
+        out[k.strip()] = v.strip()
+    return out
+
+
+def history_batches(root: str, fs: Any, bridge: str, camera: str, params: dict[str, str]) -> list[pa.RecordBatch]:
+    """Answer one history query with message batches of the stream's registered schema."""
+    stream = params.get("stream", "displacements")
+    if stream not in STREAMS:
+        raise ValueError(f"unknown stream {stream!r}; one of {', '.join(STREAMS)}")
+    table = query_history(
+        root,
+        fs,
+        stream,
+        bridge,
+        camera,
+        target_id=params.get("target") or None,
+        t_from_ns=int(params["from"]) if params.get("from") else None,
+        t_to_ns=int(params["to"]) if params.get("to") else None,
+        limit=int(params["limit"]) if params.get("limit") else None,
+    )
+    schema = messages.SCHEMAS[stream]
+    table = table.select([f.name for f in schema]).cast(schema)
+    if table.num_rows == 0:
+        return [pa.RecordBatch.from_pylist([], schema=schema)]
+    return table.combine_chunks().to_batches(max_chunksize=REPLY_ROWS)
+
+
+def run(args: argparse.Namespace) -> int:
+    site = load_site_or_exit(args.site)
+    if site is None:
+        return EXIT_CONFIG
+    try:
+        fs, root = filesystem_for(
+            args.root,
+            s3_endpoint=args.s3_endpoint,
+            access_key=args.s3_access_key,
+            secret_key=args.s3_secret_key,
+            region=args.s3_region,
+        )
+    except Exception as exc:  # StoreLocationError
+        print(f"error: store root {args.root}: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    journal_dir = (
+        Path(args.journal)
+        if args.journal
+        else (Path(args.root).parent / "journal" if not args.root.startswith("s3://") else Path("data/journal"))
+    )
+    store = Store(ParquetSink(root, fs), journal_dir, args.fsync)
+    store.recover()
+    streams = [s for s in args.streams.split(",") if s]
+    bridge, camera = site.bridge, site.camera.id
+
+    with make_service("store", site, args) as svc:
+        for stream in streams:
+            key = svc.keys.health() if stream == "health" else None
+
+            def on_msg(msg: Message, stream: str = stream) -> None:
+                source = msg.stamp.source if msg.stamp is not None else "unknown"
+                store.append(stream, f"{bridge}/{camera}/{source}", msg.batch)
+
+            svc.subscribe(stream, on_msg, key=key)
+        svc.every(args.commit_s, store.commit, "commit")
+        svc.on_stop(store.close)
+        _serve_history(svc, root, fs, bridge, camera)
+        code = svc.run()
+    log.info("store: %d rows journaled; sink %s", store.rows, store.sink.stats)
+    return code
+
+
+def _serve_history(svc: Service, root: str, fs: Any, bridge: str, camera: str) -> None:
+    """History queryable, answered on its own thread (never on a Zenoh thread)."""
+    q = svc.session.declare_queryable(svc.keys.query, zenoh.handlers.FifoChannel(16))
+    qos = QOS["history"]
+
+    def serve() -> None:
+        while True:
+            try:
+                query = q.recv()
+            except Exception:
+                return
+            t0 = time.monotonic()
+            try:
+                params = parse_parameters(str(query.parameters))
+                batches = history_batches(root, fs, bridge, camera, params)
+                for b in batches:
+                    query.reply(
+                        svc.keys.query,
+                        encode(b),
+                        encoding=zenoh_encoding(messages.schema_name(b.schema) or ""),
+                        congestion_control=qos.congestion_control,
+                        priority=qos.priority,
+                        express=qos.express,
+                    )
+                log.info(
+                    "history %s: %d rows in %.0f ms",
+                    params,
+                    sum(b.num_rows for b in batches),
+                    (time.monotonic() - t0) * 1e3,
+                )
+            except Exception as exc:
+                log.warning("history query %s failed: %s", query.selector, exc)
+                try:
+                    query.reply_err(f"{type(exc).__name__}: {exc}")
+                except Exception:
+                    pass
+            finally:
+                query.drop()
+
+    threading.Thread(target=serve, name="history", daemon=True).start()

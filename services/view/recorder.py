@@ -1,0 +1,604 @@
+"""Live rerun view of one camera: thumbnails with corner overlays, displacement series, camera motion, events.
+
+Pure rerun-sdk 0.41 (no Zenoh; ``service.py`` feeds it from the bus). Rerun is a best-effort side channel
+(DESIGN.md rule 11, note §4 and rules 19-20):
+
+- a dedicated :class:`rerun.RecordingStream`, never the global one;
+- JPEG thumbnails (``EncodedImage``), never raw frames;
+- displacement and motion series are buffered per entity and sent with ``send_columns`` every
+  ``series_batch_frames`` frames or ``series_max_latency_s`` seconds, whichever comes first. Measured on
+  this machine (10 targets x 4 series, 600 frames, file sink): per-row ``log`` 1.7 ms/frame, ``send_columns``
+  every 30 frames 0.21 ms/frame, every 60 frames 0.12 ms/frame; every frame 5.9 ms/frame and a 29 MB file
+  (one chunk per call), so small batches are the worst choice. The whole recorder (10 targets: corners,
+  5 displacement series each, 8 motion series, a thumbnail per second) cost 12.3 / 1.0 / 0.35 ms per frame
+  with batches of 1 / 30 / 300 frames (``/tmp`` bench, 1200 frames, file sink);
+- the recorder's own buffer is bounded (at most ``series_batch_frames`` rows per series and
+  ``max_pending_rows`` in total); serving sinks keep at most ``server_memory_limit`` for late viewers.
+  Known limit: a ``grpc:`` sink whose server is unreachable buffers inside rerun without bound
+  (rerun#11519); :meth:`ViewRecorder.flush` waits at most ``flush_timeout_s``.
+
+Pixel convention: bridgecam pixel centres are integers; rerun puts pixel ``i``'s centre at ``i + 0.5``.
+A full-frame corner ``x_px`` is therefore drawn at ``(x_px + 0.5) * scale`` in thumbnail space (``scale`` =
+thumbnail width / full width, the ``cv2.resize`` convention).
+
+The rerun viewer's anonymous analytics only run in the viewer (``spawn``/``web``), never in this SDK
+process; disable them per host with ``rerun analytics disable`` (or ``CI=1`` in the environment).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Self
+
+import numpy as np
+import rerun as rr
+from numpy.typing import NDArray
+
+from bridgecam.view import paths
+from bridgecam.view.blueprint import default_blueprint
+
+__all__ = ["SinkSpec", "ViewInputError", "ViewRecorder", "ViewSinkError", "parse_sink"]
+
+log = logging.getLogger(__name__)
+
+_DRAWN_STATUSES = frozenset({"ok", "doubtful"})
+_LEVELS = {
+    "debug": rr.TextLogLevel.DEBUG,
+    "info": rr.TextLogLevel.INFO,
+    "warning": rr.TextLogLevel.WARN,
+    "alarm": rr.TextLogLevel.ERROR,
+    "error": rr.TextLogLevel.ERROR,
+    "critical": rr.TextLogLevel.CRITICAL,
+}
+# Measuring targets get distinct colours (tab10 without grey); references grey-blue tones.
+_MEASURING_RGB = [
+    (31, 119, 180),
+    (255, 127, 14),
+    (44, 160, 44),
+    (214, 39, 40),
+    (148, 103, 189),
+    (140, 86, 75),
+    (227, 119, 194),
+    (188, 189, 34),
+    (23, 190, 207),
+]
+_REFERENCE_RGB = [(120, 120, 120), (90, 110, 140), (150, 150, 170), (70, 80, 90)]
+_DOUBTFUL_RGB = (255, 210, 0)
+_DOUBTFUL_CLASS_OFFSET = 1000
+_EVENT_RGB = {"alarm": (230, 40, 40), "error": (230, 40, 40), "warning": (240, 170, 0)}
+
+
+class ViewSinkError(ValueError):
+    """An invalid ``sink`` specification."""
+
+
+class ViewInputError(ValueError):
+    """Data handed to the recorder is malformed (missing key, bad JPEG, bad shape); the message says which."""
+
+
+@dataclass(frozen=True)
+class SinkSpec:
+    """A parsed sink: ``kind`` is spawn | rrd | grpc | web | serve; ``target`` the path or URL ('' if none)."""
+
+    kind: str
+    target: str = ""
+
+
+def parse_sink(sink: str) -> SinkSpec:
+    """Parse ``"spawn" | "rrd:PATH" | "grpc:URL" | "web" | "serve"``.
+
+    Raises
+    ------
+    ViewSinkError
+        Unknown kind, missing path, or a gRPC URL not of the form ``rerun[+http|+https]://host:port/proxy``.
+    """
+    kind, _, target = sink.partition(":")
+    kind = kind.strip().lower()
+    if kind in ("spawn", "web", "serve"):
+        if target:
+            raise ViewSinkError(f"sink '{kind}' takes no argument (got {sink!r}); use web_port/grpc_port")
+        return SinkSpec(kind)
+    if kind == "rrd":
+        if not target:
+            raise ViewSinkError("sink 'rrd:PATH' needs a file path")
+        return SinkSpec(kind, target)
+    if kind == "grpc":
+        if not target.startswith(("rerun://", "rerun+http://", "rerun+https://")) or not target.rstrip("/").endswith(
+            "/proxy"
+        ):
+            raise ViewSinkError(f"sink 'grpc:URL' needs a URL like rerun+http://127.0.0.1:9876/proxy, got {target!r}")
+        return SinkSpec(kind, target)
+    raise ViewSinkError(f"unknown view sink {sink!r}; expected spawn, rrd:PATH, grpc:URL, web or serve")
+
+
+def _ts(t_ns: int) -> np.datetime64:
+    return np.datetime64(int(t_ns), "ns")
+
+
+def _f(row: Mapping[str, object], key: str) -> float:
+    """A float field of a row; None becomes NaN (unmeasurable), a missing key is an input error."""
+    try:
+        v = row[key]
+    except KeyError:
+        raise ViewInputError(f"row has no {key!r} (keys: {sorted(row)})") from None
+    return math.nan if v is None else float(v)  # type: ignore[arg-type]
+
+
+class _SeriesBuffer:
+    """Bounded per-entity column buffer for ``send_columns`` (one scalar per row)."""
+
+    def __init__(self, batch_frames: int, max_latency_s: float, max_pending_rows: int) -> None:
+        self.batch_frames = batch_frames
+        self.max_latency_s = max_latency_s
+        self.max_pending_rows = max_pending_rows
+        self._seq: dict[str, list[int]] = {}
+        self._t_ns: dict[str, list[int]] = {}
+        self._val: dict[str, list[float]] = {}
+        self.pending_rows = 0
+        self._first_monotonic: float | None = None
+
+    def add(self, path: str, seq: int, t_ns: int, value: float) -> None:
+        if path not in self._seq:
+            self._seq[path], self._t_ns[path], self._val[path] = [], [], []
+        self._seq[path].append(int(seq))
+        self._t_ns[path].append(int(t_ns))
+        self._val[path].append(value)
+        self.pending_rows += 1
+        if self._first_monotonic is None:
+            self._first_monotonic = time.monotonic()
+
+    def due(self) -> bool:
+        if self.pending_rows == 0:
+            return False
+        if self.pending_rows >= self.max_pending_rows:
+            return True
+        if any(len(v) >= self.batch_frames for v in self._seq.values()):
+            return True
+        assert self._first_monotonic is not None
+        return time.monotonic() - self._first_monotonic >= self.max_latency_s
+
+    def drain(self, rec: rr.RecordingStream) -> int:
+        """Send everything buffered; return the number of rows sent."""
+        sent = 0
+        for path, seqs in self._seq.items():
+            if not seqs:
+                continue
+            seq_arr = np.asarray(seqs, dtype=np.int64)
+            ts_arr = np.asarray(self._t_ns[path], dtype=np.int64).astype("datetime64[ns]")
+            rec.send_columns(
+                path,
+                indexes=[
+                    rr.TimeColumn(paths.TIMELINE_FRAME, sequence=seq_arr),
+                    rr.TimeColumn(paths.TIMELINE_CAPTURE, timestamp=ts_arr),
+                ],
+                columns=rr.Scalars.columns(scalars=np.asarray(self._val[path], dtype=np.float64)),
+            )
+            sent += len(seqs)
+            seqs.clear()
+            self._t_ns[path].clear()
+            self._val[path].clear()
+        self.pending_rows = 0
+        self._first_monotonic = None
+        return sent
+
+
+class ViewRecorder:
+    """Write one camera's live view to a rerun sink.
+
+    Parameters
+    ----------
+    bridge, camera
+        Site ids, shown in the static ``site`` document and used as the rerun recording id
+        (``<bridge>/<camera>``) so several processes logging the same camera share one recording.
+    targets
+        ``(target_id, role)`` pairs in site order; role is ``reference`` or ``measuring``.
+    sink
+        ``"spawn"`` (start a native viewer), ``"rrd:PATH"`` (write a file), ``"grpc:URL"`` (stream to a running
+        viewer or server, ``rerun+http://host:port/proxy``), ``"web"`` (host a gRPC server plus the web viewer)
+        or ``"serve"`` (gRPC server only; connect with ``rerun rerun+http://host:port/proxy``).
+    server_memory_limit
+        Memory the gRPC server (``web``, ``serve``, ``spawn``) keeps for late viewers; the oldest data is
+        dropped beyond it, static data never.
+    application_id
+        Rerun application id.
+    web_port, grpc_port
+        Ports for ``web``/``serve``/``spawn`` (rerun defaults 9090 / 9876 when None).
+    open_browser
+        ``web`` only: open the viewer in the local browser.
+    units
+        Measuring-unit ids, for the camera-motion views of the default blueprint (optional).
+    method
+        The primary compensation method whose corrected series go to ``targets/<tid>/corrected``; None: the
+        first method seen. Other methods go to ``targets/<tid>/alt/<method>``.
+    series_batch_frames, series_max_latency_s, max_pending_rows
+        Series batching (see the module docstring): send after this many frames or seconds, whichever comes
+        first. Defaults: 30 frames / 0.5 s for live sinks, 300 frames / 10 s for ``rrd`` (each
+        ``send_columns`` call is one chunk with ~2 KB of schema, so files want large batches). The buffer
+        never holds more than ``max_pending_rows``.
+    window_s
+        Visible time window of the default blueprint's series views; None shows everything. Default: 120 s
+        for live sinks, everything for ``rrd``.
+    flush_timeout_s
+        Upper bound on :meth:`flush` / :meth:`close` waiting for the sink.
+    site_info
+        Extra ``key: value`` lines for the static ``site`` document (e.g. camera model, location).
+
+    Raises
+    ------
+    ViewSinkError
+        The sink specification is invalid.
+    """
+
+    def __init__(
+        self,
+        bridge: str,
+        camera: str,
+        targets: list[tuple[str, str]],
+        sink: str,
+        server_memory_limit: str = "256MiB",
+        application_id: str = "bridgecam",
+        web_port: int | None = None,
+        grpc_port: int | None = None,
+        open_browser: bool = False,
+        *,
+        units: Sequence[str] | None = None,
+        method: str | None = None,
+        series_batch_frames: int | None = None,
+        series_max_latency_s: float | None = None,
+        max_pending_rows: int = 100_000,
+        window_s: float | None | str = "auto",
+        flush_timeout_s: float = 2.0,
+        viewer_memory_limit: str = "2GiB",
+        site_info: Mapping[str, str] | None = None,
+    ) -> None:
+        self.spec = parse_sink(sink)
+        to_file = self.spec.kind == "rrd"
+        batch = series_batch_frames if series_batch_frames is not None else (300 if to_file else 30)
+        latency_s = series_max_latency_s if series_max_latency_s is not None else (10.0 if to_file else 0.5)
+        if batch < 1 or max_pending_rows < 1 or latency_s <= 0:
+            raise ValueError("series_batch_frames and max_pending_rows must be >= 1, series_max_latency_s > 0")
+        self.bridge = bridge
+        self.camera = camera
+        self.targets = [(str(t), str(r)) for t, r in targets]
+        self._method = method
+        self._primary_unit: dict[str, str] = {}
+        self._styled: set[str] = set()
+        self._lock = threading.Lock()
+        self._closed = False
+        self._buffer = _SeriesBuffer(batch, latency_s, max_pending_rows)
+        self.flush_timeout_s = flush_timeout_s
+        self.uri: str | None = None  # gRPC URL of a served sink (web, serve, spawn), for logs and tests
+        self.rows_sent = 0
+        self._colors = self._assign_colors()
+        self._class_ids = {tid: k for k, (tid, _) in enumerate(self.targets)}
+
+        if window_s == "auto":
+            window: float | None = None if self.spec.kind == "rrd" else 120.0
+        else:
+            window = None if window_s is None else float(window_s)
+        self.blueprint = default_blueprint([t for t, _ in self.targets], units, window_s=window)
+        self.rec = rr.RecordingStream(application_id, recording_id=f"{bridge}/{camera}")
+        self._open_sink(server_memory_limit, web_port, grpc_port, open_browser, viewer_memory_limit)
+        self._log_static(site_info or {})
+        log.info("rerun view %s/%s -> %s%s", bridge, camera, self.spec.kind, f" ({self.uri})" if self.uri else "")
+
+    # ------------------------------------------------------------------ setup
+    def _open_sink(
+        self,
+        server_memory_limit: str,
+        web_port: int | None,
+        grpc_port: int | None,
+        open_browser: bool,
+        viewer_memory_limit: str,
+    ) -> None:
+        spec, bp = self.spec, self.blueprint
+        if spec.kind == "rrd":
+            Path(spec.target).parent.mkdir(parents=True, exist_ok=True)
+            self.rec.save(spec.target, default_blueprint=bp)
+        elif spec.kind == "grpc":
+            self.rec.connect_grpc(spec.target, default_blueprint=bp)
+            self.uri = spec.target
+        elif spec.kind in ("serve", "web"):
+            self.uri = self.rec.serve_grpc(
+                grpc_port=grpc_port, default_blueprint=bp, server_memory_limit=server_memory_limit
+            )
+            if spec.kind == "web":
+                rr.serve_web_viewer(web_port=web_port, open_browser=open_browser, connect_to=self.uri)
+        elif spec.kind == "spawn":
+            port = 9876 if grpc_port is None else grpc_port
+            rr.spawn(
+                port=port,
+                memory_limit=viewer_memory_limit,
+                server_memory_limit=server_memory_limit,
+                default_blueprint=bp,
+                recording=self.rec,
+            )
+            self.uri = f"rerun+http://127.0.0.1:{port}/proxy"
+        else:  # pragma: no cover - parse_sink rejects everything else
+            raise ViewSinkError(spec.kind)
+
+    def _assign_colors(self) -> dict[str, tuple[int, int, int]]:
+        colors: dict[str, tuple[int, int, int]] = {}
+        n_ref = n_meas = 0
+        for tid, role in self.targets:
+            if role == "reference":
+                colors[tid] = _REFERENCE_RGB[n_ref % len(_REFERENCE_RGB)]
+                n_ref += 1
+            else:
+                colors[tid] = _MEASURING_RGB[n_meas % len(_MEASURING_RGB)]
+                n_meas += 1
+        return colors
+
+    def _color(self, target_id: str) -> tuple[int, int, int]:
+        if target_id not in self._colors:  # a target the site did not list: still shown
+            self._colors[target_id] = _MEASURING_RGB[len(self._colors) % len(_MEASURING_RGB)]
+        return self._colors[target_id]
+
+    def _log_static(self, site_info: Mapping[str, str]) -> None:
+        lines = [f"# {self.bridge} / {self.camera}", ""]
+        lines += [f"- **{k}**: {v}" for k, v in site_info.items()]
+        lines += ["", "| target | role |", "|---|---|"] + [f"| {t} | {r} |" for t, r in self.targets]
+        with self._lock:
+            self.rec.log(paths.SITE, rr.TextDocument("\n".join(lines), media_type=rr.MediaType.MARKDOWN), static=True)
+            self._log_annotations()
+            self.rec.log(
+                paths.CORNERS, rr.Points2D.from_fields(radii=rr.Radius.ui_points(4.0), show_labels=True), static=True
+            )
+            for tid, _ in self.targets:
+                for kind in ("raw", "corrected"):
+                    for axis in ("dx_mm", "dy_mm"):
+                        self._style(paths.target_series(tid, kind, axis), tid, f"{tid} {kind} {axis}", kind == "raw")
+
+    def _class_id(self, target_id: str) -> int:
+        """Annotation class of a target (its index); a target the site did not list gets a new class."""
+        if target_id not in self._class_ids:  # caller holds the lock
+            self._class_ids[target_id] = len(self._class_ids)
+            self._log_annotations()
+        return self._class_ids[target_id]
+
+    def _log_annotations(self) -> None:
+        """Static annotation context at ``camera/image``: one class per target (and a yellow 'doubtful' twin),
+        keypoints 0/1 = left/right corner joined by a line (caller holds the lock)."""
+        classes = []
+        for tid, cid in self._class_ids.items():
+            for offset, label, color in (
+                (0, tid, self._color(tid)),
+                (_DOUBTFUL_CLASS_OFFSET, f"{tid}?", _DOUBTFUL_RGB),
+            ):
+                classes.append(
+                    rr.ClassDescription(
+                        info=rr.AnnotationInfo(id=cid + offset, label=label, color=color),
+                        keypoint_annotations=[rr.AnnotationInfo(id=0, label="L"), rr.AnnotationInfo(id=1, label="R")],
+                        keypoint_connections=[(0, 1)],
+                    )
+                )
+        self.rec.log(paths.IMAGE, rr.AnnotationContext(classes), static=True)
+
+    def _style(self, path: str, target_id: str | None, name: str, thin: bool = False) -> None:
+        """Log the static SeriesLines style of a series once (caller holds the lock)."""
+        if path in self._styled:
+            return
+        self._styled.add(path)
+        kwargs: dict[str, object] = {"names": name, "widths": 1.0 if thin else 2.0}
+        if target_id is not None:
+            kwargs["colors"] = [self._color(target_id)]
+        self.rec.log(path, rr.SeriesLines(**kwargs), static=True)  # type: ignore[arg-type]
+
+    def _set_frame_time(self, seq: int, t_capture_ns: int) -> None:
+        self.rec.set_time(paths.TIMELINE_FRAME, sequence=int(seq))
+        self.rec.set_time(paths.TIMELINE_CAPTURE, timestamp=_ts(t_capture_ns))
+
+    def _maybe_drain(self) -> None:
+        if self._buffer.due():
+            self.rows_sent += self._buffer.drain(self.rec)
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise RuntimeError("ViewRecorder is closed")
+
+    @property
+    def pending_rows(self) -> int:
+        """Series rows buffered and not yet handed to rerun (bounded by ``max_pending_rows``)."""
+        return self._buffer.pending_rows
+
+    # ------------------------------------------------------------------ data
+    def log_thumbnail(
+        self, seq: int, t_capture_ns: int, jpeg: bytes, full_width: int, full_height: int, scale: float
+    ) -> None:
+        """Log a JPEG thumbnail of the whole frame at ``camera/image``.
+
+        ``full_width`` x ``full_height`` is the full frame in px and ``scale`` the thumbnail / full size ratio;
+        both are logged next to the image (``AnyValues``) so overlays can be mapped back to full-frame px.
+
+        Raises
+        ------
+        ViewInputError
+            ``jpeg`` is empty or not a JPEG (no SOI marker), or ``scale`` is not in (0, 1].
+        """
+        data = bytes(jpeg)
+        if len(data) < 4 or data[:2] != b"\xff\xd8":
+            raise ViewInputError("thumbnail is not a JPEG (missing FFD8 start-of-image marker)")
+        if not (0.0 < scale <= 1.0):
+            raise ViewInputError(f"thumbnail scale must be in (0, 1], got {scale}")
+        with self._lock:
+            self._check_open()
+            self._set_frame_time(seq, t_capture_ns)
+            self.rec.log(
+                paths.IMAGE,
+                rr.EncodedImage(contents=data, media_type="image/jpeg"),
+                rr.AnyValues(
+                    full_width_px=int(full_width), full_height_px=int(full_height), thumbnail_scale=float(scale)
+                ),
+            )
+            self._maybe_drain()
+
+    def log_corners(
+        self,
+        seq: int,
+        t_capture_ns: int,
+        corners: Mapping[str, NDArray[np.float64]],
+        status: Mapping[str, str],
+        scale: float,
+    ) -> None:
+        """Log the corner overlay at ``camera/image/corners`` (thumbnail pixel space).
+
+        Parameters
+        ----------
+        corners
+            target id -> (2, 2) full-frame px, row 0 the left corner (bridgecam.schemas.types.TargetObservation).
+        status
+            target id -> status name (TargetStatus names, any case; a target missing here counts as ``ok``).
+            Only ``ok`` and ``doubtful`` targets with finite corners are drawn; doubtful ones in yellow. Lost targets are not drawn, and a frame
+            without drawable targets clears the overlay (never an old position).
+        scale
+            Thumbnail / full-frame size ratio.
+        """
+        with self._lock:
+            self._check_open()
+            pos: list[NDArray[np.float64]] = []
+            class_ids: list[int] = []
+            for tid, xy in corners.items():
+                arr = np.asarray(xy, dtype=np.float64)
+                if arr.shape != (2, 2):
+                    raise ViewInputError(f"corners of {tid!r} must have shape (2, 2), got {arr.shape}")
+                st = str(status.get(tid, "ok")).lower()
+                if st not in _DRAWN_STATUSES or not np.all(np.isfinite(arr)):
+                    continue
+                pos.append((arr + 0.5) * float(scale))
+                class_ids.append(self._class_id(tid) + (_DOUBTFUL_CLASS_OFFSET if st == "doubtful" else 0))
+            positions = np.concatenate(pos) if pos else np.zeros((0, 2))
+            self._set_frame_time(seq, t_capture_ns)
+            # Label and colour come from the static annotation context (class = target, keypoint = L/R),
+            # so a frame costs positions + two small ids per corner.
+            self.rec.log(
+                paths.CORNERS,
+                rr.Points2D(
+                    positions,
+                    class_ids=np.repeat(np.asarray(class_ids, dtype=np.uint16), 2),
+                    keypoint_ids=np.tile(np.array([0, 1], dtype=np.uint16), len(class_ids)),
+                ),
+            )
+            self._maybe_drain()
+
+    def log_displacements(self, seq: int, t_capture_ns: int, rows: Sequence[Mapping[str, object]]) -> None:
+        """Buffer one frame's displacement rows (Displacement fields) as raw and corrected series.
+
+        Each row needs ``target_id, unit_id, method, raw_dx_mm, raw_dy_mm, dx_mm, dy_mm`` (``dz_mm`` optional).
+        The primary method's rows of a target's first unit go to ``targets/<tid>/raw|corrected/<axis>``;
+        other methods to ``targets/<tid>/alt/<method>/corrected/<axis>``; a second unit of the same target to
+        ``targets/<tid>/units/<unit>/<method>/…``. NaN (or None) values are kept as NaN: a gap, not a value.
+
+        Raises
+        ------
+        ViewInputError
+            A row lacks a required key.
+        """
+        with self._lock:
+            self._check_open()
+            for row in rows:
+                try:
+                    tid, unit, method = str(row["target_id"]), str(row["unit_id"]), str(row["method"])
+                except KeyError as exc:
+                    raise ViewInputError(f"displacement row has no {exc.args[0]!r}") from None
+                if self._method is None:
+                    self._method = method
+                first_unit = self._primary_unit.setdefault(tid, unit)
+                kinds: tuple[str, ...]
+                if unit != first_unit:
+                    kinds, alt_method, alt_unit = ("corrected",), method, unit
+                elif method != self._method:
+                    kinds, alt_method, alt_unit = ("corrected",), method, None
+                else:
+                    kinds, alt_method, alt_unit = ("raw", "corrected"), None, None
+                axes = ("dx_mm", "dy_mm", "dz_mm") if "dz_mm" in row else ("dx_mm", "dy_mm")
+                for kind in kinds:
+                    for axis in axes:
+                        if kind == "raw" and axis == "dz_mm":
+                            continue
+                        value = _f(row, f"raw_{axis}" if kind == "raw" else axis)
+                        path = paths.target_series(tid, kind, axis, method=alt_method, unit=alt_unit)
+                        label = " ".join(x for x in (tid, alt_unit, alt_method, kind, axis) if x)
+                        self._style(path, tid, label, thin=kind == "raw")
+                        self._buffer.add(path, seq, t_capture_ns, value)
+            self._maybe_drain()
+
+    def log_motion(self, seq: int, t_capture_ns: int, rows: Sequence[Mapping[str, object]]) -> None:
+        """Buffer one frame's camera-motion rows (CameraMotion fields) under ``camera_motion/<unit>/…``.
+
+        Each row needs ``unit_id`` and ``method``; every CameraMotion float field present is logged (grouped
+        as translation, rotation, paper K terms and fit quality, see :data:`paths.MOTION_FIELDS`).
+        """
+        with self._lock:
+            self._check_open()
+            for row in rows:
+                try:
+                    unit, method = str(row["unit_id"]), str(row["method"])
+                except KeyError as exc:
+                    raise ViewInputError(f"motion row has no {exc.args[0]!r}") from None
+                if self._method is None:
+                    self._method = method
+                alt = None if method == self._method else method
+                for field in paths.MOTION_FIELDS:
+                    if field not in row:
+                        continue
+                    path = paths.motion_series(unit, field, alt)
+                    self._style(path, None, " ".join(x for x in (unit, alt, field) if x))
+                    self._buffer.add(path, seq, t_capture_ns, _f(row, field))
+            self._maybe_drain()
+
+    def log_event(
+        self, t_ns: int, kind: str, severity: str, subject: str, message: str, *, seq: int | None = None
+    ) -> None:
+        """Log one event (alarm, lost target, degenerate unit, haze, …) to ``events`` as a TextLog.
+
+        ``severity`` is info | warning | alarm | error (also debug, critical); alarms show as ERROR level.
+        The event sits on the capture-time timeline at ``t_ns`` and, when ``seq`` is given (>= 0), on the
+        frame timeline too.
+
+        Raises
+        ------
+        ViewInputError
+            Unknown severity.
+        """
+        sev = severity.lower()
+        if sev not in _LEVELS:
+            raise ViewInputError(f"unknown event severity {severity!r}; expected one of {sorted(_LEVELS)}")
+        text = f"[{kind}] {subject}: {message}" if subject else f"[{kind}] {message}"
+        with self._lock:
+            self._check_open()
+            self.rec.reset_time()  # no stale frame number from the previous log call on this thread
+            if seq is not None and seq >= 0:
+                self.rec.set_time(paths.TIMELINE_FRAME, sequence=int(seq))
+            self.rec.set_time(paths.TIMELINE_CAPTURE, timestamp=_ts(t_ns))
+            self.rec.log(paths.EVENTS, rr.TextLog(text, level=_LEVELS[sev], color=_EVENT_RGB.get(sev)))
+
+    # ------------------------------------------------------------------ lifetime
+    def flush(self) -> None:
+        """Send buffered series and wait (at most ``flush_timeout_s``) until the sink has the data."""
+        with self._lock:
+            if self._closed:
+                return
+            self.rows_sent += self._buffer.drain(self.rec)
+            self.rec.flush(timeout_sec=self.flush_timeout_s)
+
+    def close(self) -> None:
+        """Flush and disconnect (this shuts down a served gRPC server). Idempotent."""
+        if self._closed:
+            return
+        self.flush()
+        with self._lock:
+            self._closed = True
+            self.rec.disconnect()
+        log.info("rerun view %s/%s closed (%d series rows sent)", self.bridge, self.camera, self.rows_sent)
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
