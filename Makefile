@@ -10,13 +10,12 @@ $(BIN)/python:
 	$(PY) -m venv $(VENV) || python3 -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 
-# Every distribution of the repository, in editable mode (services/*/ and the rest: see README.md, "Layout").
-PACKAGES := schemas services/common services/capture services/detect services/compensate services/store \
-	services/view sim app
-PYPROJECTS := $(addsuffix /pyproject.toml,$(PACKAGES))
+# Every distribution of the repository (schemas/, services/*/, sim/, app/: README.md, "Layout"), editable,
+# with the test extras; deploy/install.py follows their dependencies on each other to their folders.
+PYPROJECTS := $(wildcard schemas/pyproject.toml services/*/pyproject.toml sim/pyproject.toml app/pyproject.toml)
 
-$(STAMP): $(PYPROJECTS) | $(BIN)/python
-	$(BIN)/python -m pip install --quiet $(foreach p,$(filter-out app,$(PACKAGES)),-e ./$(p)) -e './app[test]'
+$(STAMP): $(PYPROJECTS) deploy/install.py | $(BIN)/python
+	$(BIN)/python deploy/install.py --editable 'bridgecam[test]' --quiet
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -33,5 +32,5 @@ bench: $(STAMP)
 	$(BIN)/python bench/throughput.py
 
 clean:
-	rm -rf $(VENV) data build $(addsuffix /build,$(PACKAGES))
+	rm -rf $(VENV) data build $(patsubst %/pyproject.toml,%/build,$(PYPROJECTS))
 	find . -name "*.egg-info" -prune -exec rm -rf {} +

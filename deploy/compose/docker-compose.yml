@@ -2,7 +2,8 @@
 # Example only: docker is not available where bridgecam is developed, so this file is checked for syntax
 # (tests/test_deploy_configs.py), not run.
 #
-#   docker build -f deploy/compose/Dockerfile -t bridgecam:0.1.0 .
+#   for s in capture detect compensate store view; do
+#     docker build -f deploy/compose/Dockerfile --build-arg SERVICE=$s -t bridgecam-$s:0.2.0 .; done
 #   BRIDGECAM_SITE_FILE=./examples/site-folder.toml docker compose -f deploy/compose/docker-compose.yml up
 #
 # Shared memory: zenoh moves full frames between co-located processes through POSIX shared memory in
@@ -12,7 +13,6 @@
 # rest centrally with deploy/profiles/central.json5 (see docs/deployment.md).
 
 x-service: &service
-  image: bridgecam:0.1.0
   restart: unless-stopped
   ipc: "service:router"
   depends_on: [router]
@@ -24,7 +24,7 @@ x-service: &service
 
 services:
   router:
-    image: bridgecam:0.1.0
+    image: bridgecam-capture:0.2.0  # the smallest image; the router comes with services/common
     restart: unless-stopped
     ipc: shareable
     shm_size: "1gb"
@@ -34,20 +34,24 @@ services:
 
   capture:
     <<: *service
+    image: bridgecam-capture:0.2.0
     command: [capture, /etc/bridgecam/site.toml, --connect, tcp/router:7447]
     # A live camera: pass the device through, e.g.
     # devices: ["/dev/video0:/dev/video0"]
 
   detect:
     <<: *service
+    image: bridgecam-detect:0.2.0
     command: [detect, /etc/bridgecam/site.toml, --connect, tcp/router:7447]
 
   compensate:
     <<: *service
+    image: bridgecam-compensate:0.2.0
     command: [compensate, /etc/bridgecam/site.toml, --connect, tcp/router:7447]
 
   store:
     <<: *service
+    image: bridgecam-store:0.2.0
     command: [store, /etc/bridgecam/site.toml, --connect, tcp/router:7447, --root, /data/store]
     # S3 instead of the volume:  --root s3://bucket/prefix --s3-endpoint http://minio:9000
     # with AWS_ACCESS_KEY_ID / AWS_SECRET_ACCESS_KEY in an env_file.
@@ -57,6 +61,7 @@ services:
 
   view:
     <<: *service
+    image: bridgecam-view:0.2.0
     # Web viewer on :9090, reading the rerun gRPC server on :9876 (kept to server_memory_limit).
     command: [view, /etc/bridgecam/site.toml, --connect, tcp/router:7447, --sink, web,
               --web-port, "9090", --grpc-port, "9876"]

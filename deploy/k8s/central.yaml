@@ -35,31 +35,31 @@ spec:
           emptyDir: {medium: Memory, sizeLimit: 1Gi}
       containers:
         - name: router
-          image: bridgecam:0.1.0
+          image: bridgecam-detect:0.2.0
           args: [router, --config, /opt/bridgecam/deploy/profiles/central.json5]
           ports: [{containerPort: 7448, name: zenoh-tls}]
           volumeMounts:
             - {name: tls, mountPath: /etc/bridgecam/tls, readOnly: true}
             - {name: dshm, mountPath: /dev/shm}
         - name: detect
-          image: bridgecam:0.1.0
+          image: bridgecam-detect:0.2.0
           args: [detect, /etc/bridgecam/site.toml, --connect, tcp/127.0.0.1:7447]
           volumeMounts: &mounts
             - {name: site, mountPath: /etc/bridgecam/site.toml, subPath: site.toml, readOnly: true}
             - {name: dshm, mountPath: /dev/shm}
         - name: compensate
-          image: bridgecam:0.1.0
+          image: bridgecam-compensate:0.2.0
           args: [compensate, /etc/bridgecam/site.toml, --connect, tcp/127.0.0.1:7447]
           volumeMounts: *mounts
         - name: store
-          image: bridgecam:0.1.0
+          image: bridgecam-store:0.2.0
           args: [store, /etc/bridgecam/site.toml, --connect, tcp/127.0.0.1:7447,
                  --root, s3://bridgecam-data/prod, --s3-endpoint, https://minio.example.net:9000]
           envFrom:
             - secretRef: {name: bridgecam-s3}     # AWS_ACCESS_KEY_ID, AWS_SECRET_ACCESS_KEY
           volumeMounts: *mounts
         - name: view
-          image: bridgecam:0.1.0
+          image: bridgecam-view:0.2.0
           args: [view, /etc/bridgecam/site.toml, --connect, tcp/127.0.0.1:7447, --sink, serve, --grpc-port, "9876"]
           ports: [{containerPort: 9876, name: rerun-grpc}]
           resources:
