@@ -8,12 +8,23 @@ The sensor tilt about the vertical axis is ``tau_y``; ``tilt_direction == "right
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
 F64 = NDArray[np.float64]
+
+
+def _cv2() -> Any:
+    """OpenCV, imported on first use: only lens-distortion inversion and the reference projection need it, so the
+    contracts install without it (``bridgecam-schemas[opencv]`` brings it; capture, detect, compensate and sim
+    depend on that)."""
+    try:
+        import cv2
+    except ImportError as e:
+        raise ImportError("a camera with lens distortion needs OpenCV: pip install 'bridgecam-schemas[opencv]'") from e
+    return cv2
 
 
 def tilt_matrix(tau_x_rad: float, tau_y_rad: float) -> F64:
@@ -139,6 +150,7 @@ class CameraModel:
 
     def project_cv2(self, points_world_m: F64, rvec: F64, tvec: F64) -> F64:
         """Reference projection through ``cv2.projectPoints`` (for tests and cross-checks)."""
+        cv2 = _cv2()
         img, _ = cv2.projectPoints(
             np.asarray(points_world_m, dtype=np.float64).reshape(-1, 1, 3),
             np.asarray(rvec, dtype=np.float64).reshape(3, 1),
@@ -152,6 +164,7 @@ class CameraModel:
         """Inverse of :meth:`project` up to depth: pixels ``(N,2)`` to normalised ``(x/z, y/z)``."""
         uv = np.asarray(px, dtype=np.float64).reshape(-1, 2)
         if self.has_lens_distortion:
+            cv2 = _cv2()
             out = cv2.undistortPoints(
                 uv.reshape(-1, 1, 2),
                 self.K,
