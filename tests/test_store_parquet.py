@@ -22,6 +22,7 @@ from store_testdata import (
 from bridgecam.schemas.messages import SCHEMAS
 from bridgecam.store.journal import Journal, segment_name
 from bridgecam.store.parquet_sink import (
+    COMMIT_LOCK,
     STAGING_DIR,
     ParquetSink,
     parse_part_name,
@@ -61,7 +62,7 @@ def test_layout_hive_partitions_and_deterministic_names(tmp_path: Path) -> None:
     )
     assert parse_part_name(path.name).first == 0  # type: ignore[union-attr]
     assert j.sealed_segments() == []  # committed segments are deleted
-    assert list((root / STAGING_DIR).iterdir()) == []  # no temporary file left behind
+    assert [p.name for p in (root / STAGING_DIR).iterdir()] == [COMMIT_LOCK]  # no temporary file left behind
     j.close()
 
 

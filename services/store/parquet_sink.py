@@ -33,13 +33,16 @@ Replaying a segment (a crash after step 3, or the same data arriving again) ther
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
+import fcntl
 import hashlib
+import json
 import logging
 import os
 import re
 import uuid
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -63,9 +66,12 @@ REJECTED_DIR = "rejected"
 SEQ_DIGITS = 12
 TIME_DIGITS = 19
 META_SOURCE = b"bridgecam.store.source"
+META_SOURCES = b"bridgecam.store.sources"  # compacted files: JSON {source key: [first, last]}
+COMMIT_LOCK = ".commit.lock"  # in the staging directory: commits into a partition and compaction exclude each other
 
 _PART_RE = re.compile(
-    r"^part-(?P<stream>[a-z][a-z0-9_]*)-(?P<first>\d+)-(?P<last>\d+)-(?P<src>[0-9a-f]{8})(?:-(?P<n>\d+))?\.parquet$"
+    r"^part-(?P<stream>[a-z][a-z0-9_]*)-(?P<first>\d+)-(?P<last>\d+)-(?P<src>[0-9a-f]{8})"
+    r"(?:-(?P<n>\d+))?(?:-c(?P<hour>\d{2}))?\.parquet$"
 )
 
 
@@ -162,11 +168,27 @@ class PartName:
     last: int
     src: str
     n: int
+    hour: int | None = None  # UTC hour of day of a compacted file (None: a file committed from a segment)
 
 
-def part_file_name(stream: str, first: int, last: int, src: str, n: int = 0, *, digits: int = SEQ_DIGITS) -> str:
-    """``part-<stream>-<first>-<last>-<src>[-<n>].parquet`` (first/last zero-padded to ``digits``)."""
+def part_file_name(
+    stream: str,
+    first: int,
+    last: int,
+    src: str,
+    n: int = 0,
+    *,
+    digits: int = SEQ_DIGITS,
+    hour: int | None = None,
+) -> str:
+    """``part-<stream>-<first>-<last>-<src>[-<n>][-c<HH>].parquet`` (first/last zero-padded to ``digits``).
+
+    ``-c<HH>`` marks a file written by compaction (:mod:`bridgecam.store.compaction`) holding the rows of
+    UTC hour ``HH``; its ``src`` is the hash of its sources' keys joined by newlines, sorted.
+    """
     suffix = f"-{n}" if n else ""
+    if hour is not None:
+        suffix += f"-c{hour:02d}"
     return f"part-{stream}-{first:0{digits}d}-{last:0{digits}d}-{src}{suffix}.parquet"
 
 
@@ -175,7 +197,8 @@ def parse_part_name(name: str) -> PartName | None:
     m = _PART_RE.match(name)
     if m is None:
         return None
-    return PartName(m["stream"], int(m["first"]), int(m["last"]), m["src"], int(m["n"] or 0))
+    hour = int(m["hour"]) if m["hour"] is not None else None
+    return PartName(m["stream"], int(m["first"]), int(m["last"]), m["src"], int(m["n"] or 0), hour)
 
 
 @dataclass
@@ -294,6 +317,9 @@ class ParquetSink:
         self.dedup_keys = {k: tuple(v) for k, v in (dedup_keys or {}).items()}
         self.rejected_dir = Path(rejected_dir) if rejected_dir is not None else None
         self.stats = CommitReport()
+        from bridgecam.store.compaction import recover  # imports this module
+
+        recover(self)  # finish or undo a compaction a crash interrupted, before anything is committed
 
     # ------------------------------------------------------------------ public API
 
@@ -461,10 +487,10 @@ class ParquetSink:
         taken: set[str] = set()
         committed: list[pa.Table] = []
         for path, part in self._list_parts(directory):
-            if part.stream != stream or part.src != src:
+            if part.stream != stream or part.last < lo or part.first > hi:
                 taken.add(path.rsplit("/", 1)[-1])
                 continue
-            if part.last < lo or part.first > hi:
+            if part.src != src and not (part.hour is not None and self._holds_source(path, src, lo, hi)):
                 taken.add(path.rsplit("/", 1)[-1])
                 continue
             try:
@@ -490,6 +516,18 @@ class ParquetSink:
         fresh = np.sort(fresh)
         return group.take(pa.array(fresh)), group.num_rows - len(fresh), taken
 
+    def _holds_source(self, path: str, src: str, lo: int, hi: int) -> bool:
+        """True if the compacted file ``path`` holds rows of source ``src`` in the order range [lo, hi]."""
+        try:
+            with self.fs.open_input_file(path) as f:
+                meta = pq.ParquetFile(f).schema_arrow.metadata or {}
+        except (OSError, pa.ArrowException):
+            return False
+        for key, (first, last) in json.loads(meta.get(META_SOURCES, b"{}")).items():
+            if source_hash(key) == src and not (last < lo or first > hi):
+                return True
+        return False
+
     def _parquet_options(self, schema: pa.Schema, order_column: str) -> dict[str, object]:
         return {
             "compression": self.compression,
@@ -514,9 +552,10 @@ class ParquetSink:
                         f.flush()
                         os.fsync(f.fileno())
                     target = Path(final)
-                    _makedirs_durable(target.parent)
-                    os.replace(tmp, target)
-                    fsync_dir(target.parent)
+                    with commit_lock(self.root):
+                        _makedirs_durable(target.parent)
+                        os.replace(tmp, target)
+                        fsync_dir(target.parent)
                 finally:
                     tmp.unlink(missing_ok=True)
             else:
@@ -556,6 +595,24 @@ class ParquetSink:
             segment.name,
             target,
         )
+
+
+@contextlib.contextmanager
+def commit_lock(root: str) -> Iterator[None]:
+    """Exclusive lock of a local store root: a commit into a partition and a compaction never overlap.
+
+    Compaction (:mod:`bridgecam.store.compaction`) replaces a whole partition directory at once; a file
+    renamed into the old directory meanwhile would be lost with it. The lock is an ``flock`` on
+    ``<root>/_staging/.commit.lock``, so it also holds between processes on one host.
+    """
+    staging = Path(root) / STAGING_DIR
+    staging.mkdir(parents=True, exist_ok=True)
+    fd = os.open(staging / COMMIT_LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)
 
 
 def _makedirs_durable(path: Path) -> None:

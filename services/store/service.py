@@ -23,6 +23,7 @@ from bridgecam.common.runtime import QOS, Message, Service, zenoh_encoding
 from bridgecam.common.svcargs import EXIT_CONFIG, add_service_arguments, load_site_or_exit, make_service
 from bridgecam.schemas import messages
 from bridgecam.schemas.codec import encode
+from bridgecam.store.compaction import compact
 from bridgecam.store.fs import filesystem_for
 from bridgecam.store.history import query_history
 from bridgecam.store.journal import Journal, parse_segment_name
@@ -41,6 +42,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--journal", default=None, help="local journal directory (default <root>/../journal or ./data/journal)"
     )
     p.add_argument("--commit-s", type=float, default=10.0, help="commit journal segments to Parquet this often")
+    p.add_argument("--compact-s", type=float, default=600.0, help="compact the lake this often (and at shutdown)")
     p.add_argument("--fsync", choices=["always", "interval"], default="interval", help="journal fsync policy")
     p.add_argument("--s3-endpoint", default=None, help="S3-compatible endpoint, e.g. http://127.0.0.1:9000")
     p.add_argument("--s3-region", default=None)
@@ -94,11 +96,16 @@ class Store:
                     j.seal()
                 self.sink.commit_sealed(j)
 
+    def compact(self) -> None:
+        with self.lock:
+            compact(self.sink)
+
     def close(self) -> None:
         with self.lock:
             for j in self.journals.values():
                 self.sink.flush(j)
                 j.close()
+            compact(self.sink)  # a clean shutdown leaves one file per stream, camera and hour
 
 
 def parse_parameters(text: str) -> dict[str, str]:
@@ -169,6 +176,7 @@ def run(args: argparse.Namespace) -> int:
 
             svc.subscribe(stream, on_msg, key=key)
         svc.every(args.commit_s, store.commit, "commit")
+        svc.every(args.compact_s, store.compact, "compact")
         svc.on_stop(store.close)
         _serve_history(svc, root, fs, bridge, camera)
         code = svc.run()
