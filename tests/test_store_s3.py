@@ -1,8 +1,8 @@
 """The store on S3-compatible storage: a real HTTP S3 server (moto's ThreadedMotoServer) on loopback.
 
-pyarrow's S3FileSystem writes; boto3, Polars (its own S3 client) and DuckDB read back. DuckDB's httpfs
-extension is downloaded from DuckDB's server on first use, which this machine cannot reach, so DuckDB reads
-through a pyarrow dataset and from a downloaded copy; the direct httpfs example runs only if it loads.
+pyarrow's S3FileSystem writes; boto3, Polars (its own S3 client) and DuckDB read back. DuckDB reads
+straight from S3 with its httpfs extension, installed as the Python package of DuckDB's version and loaded by
+path (no download at run time), through a pyarrow dataset, and from a downloaded copy.
 """
 
 from __future__ import annotations
@@ -125,16 +125,11 @@ def test_duckdb_reads_s3_through_pyarrow_and_from_a_copy(endpoint: str, store: s
     assert rows == [(N_SEQ * len(TARGETS),)]
 
 
-def test_duckdb_reads_s3_directly_with_httpfs(endpoint: str, store: str) -> None:
-    con = duckdb.connect()
-    con.sql("SET autoinstall_known_extensions = false")  # no download attempt from the test
-    try:
-        con.sql("LOAD httpfs")
-    except duckdb.Error as exc:
-        pytest.skip(
-            "DuckDB's httpfs extension is not installed (DuckDB downloads it from its own server, which this "
-            f"machine cannot reach; no PyPI package matches DuckDB {duckdb.__version__}): {str(exc)[:100]}"
-        )
+def test_duckdb_reads_s3_directly_with_httpfs_from_its_python_package(endpoint: str, store: str) -> None:
+    import duckdb_extension_httpfs
+
+    ext = Path(duckdb_extension_httpfs.__file__).parent / "extensions" / f"v{duckdb.__version__}"
+    assert (ext / "httpfs.duckdb_extension").is_file(), "duckdb and duckdb-extension-httpfs versions differ"
     rows = run_doc_example("duckdb-s3-httpfs", {DOC_ENDPOINT: endpoint.removeprefix("http://")})
     assert [(str(d), n) for d, n in rows] == [("2026-12-14", 30), ("2026-12-15", (N_SEQ - 10) * 3)]  # type: ignore[attr-defined]
 
@@ -181,3 +176,47 @@ def test_history_query_on_s3_filters_target_and_time(endpoint: str, store: str) 
         root, fs, "displacements", "b01", "cam0", target_id="M1", t_from_ns=T0_NS + 9 * S_NS, t_to_ns=T0_NS + 11 * S_NS
     )
     assert t.column("seq").to_pylist() == [9, 10] and set(t.column("target_id").to_pylist()) == {"M1"}
+
+
+class _Crash(Exception):
+    pass
+
+
+def _compacted_fill(endpoint: str, tmp_path: Path, prefix: str) -> tuple[pafs.FileSystem, str]:
+    fs, root = _fs(endpoint, prefix)
+    sink = ParquetSink(root, fs)
+    for start in range(0, 8, 2):  # four small files, all on 2026-12-14 (seq 0-7: 23:59:50-57Z)
+        _fill(tmp_path / f"j{start}", sink, range(start, start + 2))
+    return fs, root
+
+
+def _seq_target(fs: pafs.FileSystem, root: str) -> list[tuple[object, ...]]:
+    t = query_history(root, fs, "displacements", "b01", "cam0", columns=["seq", "target_id"])
+    return keys_of(t)
+
+
+def test_compaction_on_s3_merges_files_and_survives_a_crash_after_the_upload(endpoint: str, tmp_path: Path) -> None:
+    from bridgecam.store.compaction import INTENT_DIR, compact
+
+    fs, root = _compacted_fill(endpoint, tmp_path, "compact")
+    expected = sorted((s, t) for s in range(8) for t in TARGETS)
+    assert len(_keys(endpoint, "compact")) == 4
+
+    def crash(step: str) -> None:
+        if step == "uploaded":
+            raise _Crash(step)
+
+    with pytest.raises(_Crash):
+        compact(ParquetSink(root, fs), fault=crash)
+    assert any(INTENT_DIR in k for k in _keys(endpoint, "compact"))  # the intent survives the crash
+    sink = ParquetSink(root, fs)  # a new writer rolls the intent forward
+    keys = _keys(endpoint, "compact")
+    assert not any(INTENT_DIR in k and k.endswith(".json") for k in keys), keys
+    [merged] = [k for k in keys if k.endswith(".parquet")]
+    assert merged.endswith("-c23.parquet") and _seq_target(fs, root) == expected
+    assert compact(sink).files_in == 0
+    # a redelivery after compaction adds nothing
+    r = sink.commit_table(
+        pa.Table.from_batches([displacement_batch(s) for s in range(3, 6)]), "displacements", "b01/cam0/compensate-0"
+    )
+    assert r.rows_written == 0 and r.duplicates_dropped == 9
