@@ -41,6 +41,7 @@ import os
 import shutil
 import uuid
 from collections.abc import Callable, Iterable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -71,6 +72,7 @@ from bridgecam.store.parquet_sink import (
 log = logging.getLogger(__name__)
 
 NS_PER_HOUR = 3_600 * 1_000_000_000
+READ_THREADS = 4  # files read in parallel (pyarrow releases the GIL; S3 reads overlap their latency)
 INTENT_DIR = "_compaction"
 STAGED_PREFIX = "compact-"
 _RENAME_EXCHANGE = 2
@@ -145,35 +147,17 @@ def _stream_of(partition: str) -> str:
     raise ValueError(f"not a partition directory: {partition}")
 
 
-def _hours_of(sink: ParquetSink, path: str, name: PartName, time_column: str | None) -> tuple[int, ...]:
-    if name.hour is not None:  # a compacted file holds one hour of its day
-        return (-1 - name.hour,)  # resolved against the day in _plan (files of one partition share the day)
-    with sink.fs.open_input_file(path) as f:
-        pf = pq.ParquetFile(f)
-        schema = pf.schema_arrow
-        col = time_column or next(c for c in ("t_capture_ns", "t_ns") if c in schema.names)
-        idx = schema.get_field_index(col)
-        lo, hi = None, None
-        for g in range(pf.metadata.num_row_groups):
-            st = pf.metadata.row_group(g).column(idx).statistics
-            if st is None or not st.has_min_max:
-                lo = hi = None
-                break
-            mn, mx = int(_as_ns(st.min)), int(_as_ns(st.max))
-            lo = mn if lo is None else min(lo, mn)
-            hi = mx if hi is None else max(hi, mx)
-        if lo is None or hi is None:
-            t = _time_ns(pf.read(columns=[col])[col]).to_numpy()
-            lo, hi = int(t.min()), int(t.max())
-    return tuple(range(lo // NS_PER_HOUR, hi // NS_PER_HOUR + 1))
+def _read(sink: ParquetSink, path: str) -> pa.Table:
+    with sink.fs.open_input_file(path) as fh:
+        return pq.ParquetFile(fh).read()
 
 
-def _as_ns(v: object) -> int:
-    if isinstance(v, np.datetime64):
-        return int(v.astype("datetime64[ns]").astype(np.int64))
-    if hasattr(v, "timestamp") and not isinstance(v, int):  # datetime from timestamp statistics
-        return int(v.timestamp() * 1e9)  # type: ignore[attr-defined]
-    return int(v)  # type: ignore[call-overload]
+def _hours_of(stream: str, name: PartName, table: pa.Table | None) -> tuple[int, ...]:
+    """Absolute hours a file's rows touch (a compacted file: ``-1 - HH``, resolved in :func:`_plan`)."""
+    if name.hour is not None or table is None:
+        return (-1 - (name.hour or 0),)
+    t = _time_ns(table[layout_for(stream, table.schema).time_column]).to_numpy()
+    return tuple(range(int(t.min()) // NS_PER_HOUR, int(t.max()) // NS_PER_HOUR + 1))
 
 
 def _plan(files: list[_File], day_hour0: int) -> tuple[list[_File], set[int]]:
@@ -193,13 +177,17 @@ def _plan(files: list[_File], day_hour0: int) -> tuple[list[_File], set[int]]:
         hours |= more
 
 
-def _merge(sink: ParquetSink, stream: str, files: list[_File]) -> tuple[pa.Table, dict[str, list[int]], int]:
+def _merge(
+    sink: ParquetSink, stream: str, files: list[_File], loaded: dict[str, pa.Table]
+) -> tuple[pa.Table, dict[str, list[int]], int]:
     """Rows of ``files`` deduplicated, with the per-source order ranges; also the number of duplicates."""
     tables = []
     sources: dict[str, list[int]] = {}
+    missing = [f.path for f in files if f.path not in loaded]
+    with ThreadPoolExecutor(READ_THREADS) as pool:
+        loaded = {**loaded, **dict(zip(missing, pool.map(lambda p: _read(sink, p), missing), strict=True))}
     for f in files:
-        with sink.fs.open_input_file(f.path) as fh:
-            t = pq.ParquetFile(fh).read()
+        t = loaded[f.path]
         meta = t.schema.metadata or {}
         if META_SOURCES in meta:
             for key, (lo, hi) in json.loads(meta[META_SOURCES]).items():
@@ -264,18 +252,14 @@ def compact_partition(sink: ParquetSink, partition: str, *, fault: Fault = _no_f
         if len(parts) < 2:
             return report
         day = np.datetime64(partition.rsplit("date=", 1)[-1], "D").astype(np.int64)
-        time_column = None
-        files = []
-        for path, name in parts:
-            if time_column is None and name.hour is None:
-                with sink.fs.open_input_file(path) as f:
-                    time_column = layout_for(stream, pq.ParquetFile(f).schema_arrow).time_column
-            files.append(_File(path, name, ()))
-        files = [_File(f.path, f.name, _hours_of(sink, f.path, f.name, time_column)) for f in files]
+        small = [path for path, name in parts if name.hour is None]  # read once (threads), hours from the rows
+        with ThreadPoolExecutor(READ_THREADS) as pool:
+            loaded = dict(zip(small, pool.map(lambda p: _read(sink, p), small), strict=True))
+        files = [_File(path, name, _hours_of(stream, name, loaded.get(path))) for path, name in parts]
         chosen, hours = _plan(files, int(day) * 24)
         if not chosen:
             return report
-        table, _sources, dups = _merge(sink, stream, chosen)
+        table, _sources, dups = _merge(sink, stream, chosen, loaded)
         outputs = _outputs(sink, stream, table, hours)
         report = CompactionReport(
             partitions=1,
