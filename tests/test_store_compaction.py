@@ -219,3 +219,13 @@ def test_commits_and_compaction_of_one_store_exclude_each_other(tmp_path: Path) 
     assert _duckdb_keys(root) == _expected(range(48)) and len(_parts(root)) == 2
     assert keys_of(_read_all(root)) == _expected(range(48))
     assert os.listdir(root / STAGING_DIR) == [".commit.lock"]
+
+
+def test_a_crowded_partition_is_compacted_after_a_commit(tmp_path: Path) -> None:
+    root = tmp_path / "store"
+    _fill(root, tmp_path, range(12), per_file=1)  # 12 files: 10 in hour 22, 2 in hour 23
+    sink = ParquetSink(root)
+    paths = [str(p) for p in _parts(root)]
+    assert compaction.compact_crowded(sink, paths, max_files=12).files_in == 0
+    rep = compaction.compact_crowded(sink, paths, max_files=8)
+    assert rep.partitions == 1 and len(_parts(root)) == 2 and _duckdb_keys(root) == _expected(range(12))

@@ -389,3 +389,17 @@ def compact(sink: ParquetSink, streams: Iterable[str] | None = None, *, fault: F
     for p in partitions(sink, streams):
         total.add(compact_partition(sink, p, fault=fault))
     return total
+
+
+def compact_crowded(sink: ParquetSink, paths: Iterable[str], max_files: int = 64) -> CompactionReport:
+    """Compact the partitions of ``paths`` (files just committed) that hold more than ``max_files`` files.
+
+    Called after every commit, it bounds the number of files a partition holds at any time (so a commit's
+    listing and a reader's open stay cheap) and leaves little for the shutdown compaction to do.
+    """
+    total = CompactionReport()
+    for partition in sorted({p.rsplit("/", 1)[0] for p in paths}):
+        infos = sink.fs.get_file_info(pafs.FileSelector(partition, allow_not_found=True))
+        if sum(1 for i in infos if parse_part_name(i.base_name) is not None) > max_files:
+            total.add(compact_partition(sink, partition))
+    return total

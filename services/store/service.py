@@ -23,7 +23,7 @@ from bridgecam.common.runtime import QOS, Message, Service, zenoh_encoding
 from bridgecam.common.svcargs import EXIT_CONFIG, add_service_arguments, load_site_or_exit, make_service
 from bridgecam.schemas import messages
 from bridgecam.schemas.codec import encode
-from bridgecam.store.compaction import compact
+from bridgecam.store.compaction import compact, compact_crowded
 from bridgecam.store.fs import filesystem_for
 from bridgecam.store.history import query_history
 from bridgecam.store.journal import Journal, parse_segment_name
@@ -90,11 +90,13 @@ class Store:
 
     def commit(self) -> None:
         with self.lock:
+            paths = []
             for j in self.journals.values():
                 j.sync_if_due()
                 if j.open_segment is not None:
                     j.seal()
-                self.sink.commit_sealed(j)
+                paths += self.sink.commit_sealed(j).paths
+            compact_crowded(self.sink, paths)  # no partition holds more than 64 files at any time
 
     def compact(self) -> None:
         with self.lock:
