@@ -1,12 +1,16 @@
-"""Streaming throughput and latency of the live pipeline: router + detect + compensate as real processes.
+"""Streaming throughput and latency of the live pipeline: router + detect + compensate + store as real processes.
 
 The bench process plays capture: it pre-renders ROI frames of a scenario (so rendering does not limit the
 figures), publishes them over Zenoh (TCP loopback through a router) as fast as the pipeline accepts them
-(BLOCK back-pressure) and then paced at the scenario's frame rate, and receives the displacements. It prints,
-per run: frames sent and received, throughput (frames/s), and end-to-end latency (ROI frame published ->
-displacement record received) p50 / p95 / max, and writes bench/results/throughput.json.
+(BLOCK back-pressure) and then paced at given rates, and receives the displacements. It prints, per run:
+frames sent and received, throughput (frames/s), latency from publication (the capture time) to the
+displacement record received, p50 / p99 / max, the time to a committed Parquet row (the store's files
+polled every 0.2 s), CPU-seconds per frame of every service process (from /proc), bytes on the wire per
+frame of every stream (payloads seen by a subscriber), and the services' RSS over the run; writes
+bench/results/throughput.json. The machine is shared (2 cores, other sessions running): figures are
+pessimistic.
 
-    .venv/bin/python bench/throughput.py [--frames 400] [--scenario outdoor-50-20]
+    .venv/bin/python bench/throughput.py [--frames 400] [--scenario two-span] [--rates 90 180]
 """
 
 from __future__ import annotations
@@ -14,13 +18,17 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
+import tempfile
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+import pyarrow.parquet as pq
 
 from bridgecam.capture.producer import Producer
 from bridgecam.common.net import free_port
@@ -29,6 +37,7 @@ from bridgecam.common.zconfig import zenoh_config
 from bridgecam.detect.frameview import RoiFrame
 from bridgecam.detect.tracker import Tracker
 from bridgecam.schemas import messages
+from bridgecam.schemas.codec import encode
 from bridgecam.schemas.keys import Keys
 from bridgecam.sim.scenarios import get_scenario, scene_site_config
 
@@ -71,12 +80,47 @@ def run_once(site, frames, site_path: Path, paced_fps: float | None) -> dict[str
     env = {**os.environ, "BRIDGECAM_LOG": "WARNING"}
     procs = [subprocess.Popen([sys.executable, "-m", "bridgecam.common.cli", "router", "--listen", ep], env=env)]
     time.sleep(0.5)
-    for name in ("compensate", "detect"):
+    store_root = Path(tempfile.mkdtemp(prefix="bridgecam-bench-store-"))
+    extra = {
+        "store": ["--root", str(store_root / "store"), "--journal", str(store_root / "journal"), "--commit-s", "1"]
+    }
+    names = ("store", "compensate", "detect")
+    for name in names:
         procs.append(
             subprocess.Popen(
-                [sys.executable, "-m", "bridgecam.common.cli", name, str(site_path), "--connect", ep], env=env
+                [
+                    sys.executable,
+                    "-m",
+                    "bridgecam.common.cli",
+                    name,
+                    str(site_path),
+                    "--connect",
+                    ep,
+                    *extra.get(name, []),
+                ],
+                env=env,
             )
         )
+    pids = dict(zip(names, [p.pid for p in procs[1:]], strict=True))
+    wire: dict[str, int] = {}
+    rss: list[dict[str, float]] = []
+    committed: list[tuple[int, int]] = []  # (time ns, highest committed seq)
+    stop_poll = threading.Event()
+
+    def poll() -> None:
+        last = -1
+        while not stop_poll.wait(0.2):
+            now = time.time_ns()
+            rss.append({"t_s": now / 1e9, **{n: _rss_mib(pid) for n, pid in pids.items()}})
+            try:
+                top = _max_committed_seq(store_root / "store")
+            except Exception:  # a file being swapped by compaction: next poll
+                continue
+            if top > last:
+                committed.append((now, top))
+                last = top
+
+    poller = threading.Thread(target=poll, daemon=True)
     keys = Keys(site.bridge, site.camera.id)
     sent_ns: dict[int, int] = {}
     got_ns: dict[int, int] = {}
@@ -89,13 +133,25 @@ def run_once(site, frames, site_path: Path, paced_fps: float | None) -> dict[str
                 with lock:
                     for s in set(msg.batch.column("seq").to_pylist()):
                         got_ns.setdefault(int(s), now)
+                    wire["displacements"] = wire.get("displacements", 0) + len(msg.payload)
+
+            def counter(stream: str) -> Callable[[Message], None]:
+                def on(msg: Message) -> None:
+                    with lock:
+                        wire[stream] = wire.get(stream, 0) + len(msg.payload)
+
+                return on
 
             svc.subscribe("displacements", on_disp)
+            for stream in ("corners", "motion", "roi_requests"):
+                svc.subscribe(stream, counter(stream))
             pub = svc.publisher("rois")
             batches = [
                 messages.roi_batch(f.crops, f.seq, f.t_capture_ns, "bench", f.frame_width, f.frame_height)
                 for f in frames
             ]
+            payloads = [encode(b) for b in batches]
+            cpu0: dict[str, float] = {}
             t_start = [0.0]
             state = {"i": 0, "t_next": 0.0}
 
@@ -103,9 +159,11 @@ def run_once(site, frames, site_path: Path, paced_fps: float | None) -> dict[str
                 i = state["i"]
                 if i == 0:
                     # wait until detect's subscriber matches and compensate is up (liveliness)
-                    if not pub.wait_matching(30.0):
+                    if not pub.wait_matching(60.0):
                         raise RuntimeError("detect never subscribed")
                     time.sleep(1.0)
+                    cpu0.update({n: _cpu_s(pid) for n, pid in pids.items()})
+                    poller.start()
                     t_start[0] = time.monotonic()
                     state["t_next"] = t_start[0]
                 if i < len(batches):
@@ -117,58 +175,127 @@ def run_once(site, frames, site_path: Path, paced_fps: float | None) -> dict[str
                     with lock:
                         sent_ns[frames[i].seq] = time.time_ns()
                     pub.put(batches[i])
+                    wire["rois"] = wire.get("rois", 0) + len(payloads[i])
                     state["i"] += 1
                     return True
                 with lock:
                     done = len(got_ns) >= len(frames)
-                if done or time.monotonic() - t_start[0] > 120:
+                if done and committed and committed[-1][1] >= frames[-1].seq:
+                    return False
+                if time.monotonic() - t_start[0] > 180:
                     return False
                 time.sleep(0.01)
                 return True
 
             svc.run(loop)
+            cpu1 = {n: _cpu_s(pid) for n, pid in pids.items()}
             t_total = max(got_ns.values()) / 1e9 - min(sent_ns.values()) / 1e9 if got_ns else float("nan")
     finally:
+        stop_poll.set()
         for p in procs[::-1]:
             p.terminate()
             try:
                 p.wait(timeout=15)
             except subprocess.TimeoutExpired:
                 p.kill()
+    shutil.rmtree(store_root, ignore_errors=True)
     lat = np.array([(got_ns[s] - sent_ns[s]) / 1e6 for s in got_ns if s in sent_ns])
+    commit_t = np.array([t for t, _ in committed], dtype=np.int64)
+    commit_seq = np.array([q for _, q in committed], dtype=np.int64)
+    to_row = []
+    for s, t_sent in sent_ns.items():
+        k = int(np.searchsorted(commit_seq, s))  # first poll that saw seq s committed
+        if k < len(commit_t):
+            to_row.append((commit_t[k] - t_sent) / 1e6)
+    row = np.array(to_row)
+    n = max(1, len(got_ns))
+    nan = float("nan")
     return {
         "frames_sent": len(sent_ns),
         "frames_received": len(got_ns),
-        "throughput_fps": len(got_ns) / t_total if t_total > 0 else float("nan"),
-        "latency_p50_ms": float(np.percentile(lat, 50)) if lat.size else float("nan"),
-        "latency_p95_ms": float(np.percentile(lat, 95)) if lat.size else float("nan"),
-        "latency_max_ms": float(lat.max()) if lat.size else float("nan"),
+        "frames_committed": int(commit_seq[-1] + 1 - frames[0].seq) if commit_seq.size else 0,
+        "throughput_fps": len(got_ns) / t_total if t_total > 0 else nan,
+        "latency_p50_ms": float(np.percentile(lat, 50)) if lat.size else nan,
+        "latency_p99_ms": float(np.percentile(lat, 99)) if lat.size else nan,
+        "latency_max_ms": float(lat.max()) if lat.size else nan,
+        "to_parquet_p50_ms": float(np.percentile(row, 50)) if row.size else nan,
+        "to_parquet_p99_ms": float(np.percentile(row, 99)) if row.size else nan,
+        "cpu_ms_per_frame": {k: (cpu1[k] - cpu0.get(k, cpu1[k])) * 1e3 / n for k in pids},
+        "wire_bytes_per_frame": {k: v / n for k, v in sorted(wire.items())},
+        "rss_mib": {k: [r[k] for r in rss] for k in pids},
         "roi_bytes_per_frame": float(np.mean([sum(c.pixels.nbytes for c in f.crops) for f in frames])),
     }
+
+
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process (from /proc)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return float("nan")
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _rss_mib(pid: int) -> float:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return float("nan")
+
+
+def _max_committed_seq(root: Path) -> int:
+    files = list((root / "stream=displacements").rglob("*.parquet"))
+    top = -1
+    for f in files:
+        md = pq.ParquetFile(f).metadata
+        idx = md.schema.to_arrow_schema().get_field_index("seq")
+        for g in range(md.num_row_groups):
+            st = md.row_group(g).column(idx).statistics
+            if st is not None and st.has_min_max:
+                top = max(top, int(st.max))
+    return top
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=400)
-    ap.add_argument("--scenario", default="outdoor-50-20")
+    ap.add_argument("--scenario", default="two-span")
+    ap.add_argument("--rates", type=float, nargs="*", default=[90.0, 180.0], help="paced runs (frames/s)")
     ns = ap.parse_args(argv)
     site, frames, path = prerender(ns.scenario, ns.frames)
-    fps = float(site.camera.fps)
-    rows = {
-        "as fast as accepted": run_once(site, frames, path, None),
-        f"paced at {fps:g} fps": run_once(site, frames, path, fps),
-    }
+    rows = {"as fast as accepted": run_once(site, frames, path, None)}
+    for fps in ns.rates:
+        rows[f"paced at {fps:g} fps"] = run_once(site, frames, path, fps)
     print(
-        f"\nStreaming pipeline: router + detect + compensate processes on TCP loopback, {ns.scenario}, "
+        f"\nStreaming pipeline: router + detect + compensate + store processes on TCP loopback, {ns.scenario}, "
         f"{len(site.targets)} targets ({2 * len(site.targets)} corners), ROI frames of "
         f"{rows['as fast as accepted']['roi_bytes_per_frame'] / 1024:.0f} KiB, methods full_pose + paper, 2 cores"
     )
-    print(f"{'run':24} {'sent':>6} {'received':>9} {'frames/s':>9} {'p50 ms':>8} {'p95 ms':>8} {'max ms':>8}")
+    print(
+        f"{'run':24} {'sent':>6} {'received':>9} {'committed':>9} {'frames/s':>9} {'p50 ms':>8} {'p99 ms':>8}"
+        f" {'max ms':>8} {'->parquet p50':>13} {'p99 ms':>8}"
+    )
     for name, r in rows.items():
         print(
-            f"{name:24} {r['frames_sent']:6d} {r['frames_received']:9d} {r['throughput_fps']:9.1f} "
-            f"{r['latency_p50_ms']:8.1f} {r['latency_p95_ms']:8.1f} {r['latency_max_ms']:8.1f}"
+            f"{name:24} {r['frames_sent']:6d} {r['frames_received']:9d} {r['frames_committed']:9d}"
+            f" {r['throughput_fps']:9.1f} {r['latency_p50_ms']:8.1f} {r['latency_p99_ms']:8.1f}"
+            f" {r['latency_max_ms']:8.1f} {r['to_parquet_p50_ms']:13.0f} {r['to_parquet_p99_ms']:8.0f}"
         )
+    print("\ncost per frame (CPU ms of each service process; bytes on the wire of each stream)")
+    for name, r in rows.items():
+        cpu = ", ".join(f"{k} {v:.2f}" for k, v in r["cpu_ms_per_frame"].items())
+        w = ", ".join(f"{k} {v:.0f}" for k, v in r["wire_bytes_per_frame"].items())
+        print(f"{name:24} CPU ms/frame: {cpu}\n{'':24} bytes/frame: {w}")
+    print("\nRSS MiB over each run (first / max / last sample, every 0.2 s)")
+    for name, r in rows.items():
+        parts = []
+        for k, series in r["rss_mib"].items():
+            if series:
+                parts.append(f"{k} {series[0]:.0f}/{max(series):.0f}/{series[-1]:.0f}")
+        print(f"{name:24} " + ", ".join(parts))
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps({"scenario": ns.scenario, "frames": ns.frames, "runs": rows}, indent=1))
     path.unlink(missing_ok=True)
