@@ -1,7 +1,7 @@
 """Scale of the lake: a generated store of >= 50 million displacement rows, queried "one target, one day".
 
 The lake is written by the store's own writer (``ParquetSink._write_file`` with the sink's Parquet options:
-zstd, statistics, page index, row groups sized in bytes) in the shape compaction leaves: one file
+zstd, statistics, page index, row groups sized in bytes, clustered by target) in the shape compaction leaves: one file
 ``part-displacements-<first>-<last>-<src>-c<HH>.parquet`` per camera and UTC hour. The deduplicating commit
 path is skipped (generated rows have no duplicates; it would triple the build time). Then
 :func:`~bridgecam.store.compaction.compact` runs over it (a no-op when every hour already has one file: it
@@ -106,7 +106,8 @@ def write_hour(sink: ParquetSink, table: pa.Table, source: str, first: int, last
     directory = partition_dir(sink.root, "displacements", table["bridge"][0].as_py(), table["camera"][0].as_py(), day)
     name = part_file_name("displacements", first, last, source_hash(source), hour=hour)
     per_group = int(max(1, sink.row_group_bytes // (table.nbytes / table.num_rows)))
-    sink._write_file(table, join(directory, name), per_group, "seq")
+    table = table.sort_by([("target_id", "ascending"), ("seq", "ascending")])
+    sink._write_file(table, join(directory, name), per_group, "seq", cluster="target_id")
     return table.num_rows
 
 
@@ -206,7 +207,13 @@ def lake(args: argparse.Namespace) -> int:
             f" {r['warm_max_s']:10.3f} {ok:>6s}"
         )
     RESULTS.mkdir(exist_ok=True)
-    out = {"lake": built, "queries": results, "cpus": os.cpu_count(), "loadavg": load, "note": "machine shared with other sessions"}
+    out = {
+        "lake": built,
+        "queries": results,
+        "cpus": os.cpu_count(),
+        "loadavg": load,
+        "note": "machine shared with other sessions",
+    }
     (RESULTS / "scale_lake.json").write_text(json.dumps(out, indent=2))
     return 0
 

@@ -65,8 +65,13 @@ def test_small_files_merge_into_one_file_per_hour_with_every_row_once(tmp_path: 
     assert rep.files_in == 10 and rep.files_out == 2 and rep.rows_out == 120 and rep.duplicates_dropped == 0
     assert _duckdb_keys(root) == _expected(range(40))
     for p in _parts(root):
-        t = pq.ParquetFile(p).read()
-        assert t.column("seq").to_pylist() == sorted(t.column("seq").to_pylist())
+        pf = pq.ParquetFile(p)
+        t = pf.read()
+        pairs = list(zip(t.column("target_id").to_pylist(), t.column("seq").to_pylist(), strict=True))
+        assert pairs == sorted(pairs)  # clustered by target, then in sequence order
+        idx = pf.schema_arrow.get_field_index("target_id")
+        stats = [pf.metadata.row_group(g).column(idx).statistics for g in range(pf.metadata.num_row_groups)]
+        assert pf.metadata.num_row_groups == len(TARGETS) and all(st.min == st.max for st in stats)
         hours = {(v // HOUR_NS) % 24 for v in t.column("t_capture_ns").to_pylist()}
         assert hours == {parse_part_name(p.name).hour}
         assert json.loads(t.schema.metadata[META_SOURCES])[SOURCE][0] >= 0

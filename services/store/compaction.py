@@ -4,7 +4,9 @@ The sink (:mod:`bridgecam.store.parquet_sink`) writes one file per journal segme
 interval per source; a day at the service default (10 s) is 8,640 files per stream and source. Compaction
 rewrites each ``stream=/bridge=/camera=/date=`` partition so that every UTC hour holds **one** file
 ``part-<stream>-<first>-<last>-<src>-c<HH>.parquet`` with the rows of that hour from every source, sorted by
-the stream's order column, row groups sized in bytes like the sink's, duplicate rows (same
+``target_id`` (for streams that have one) and then the order column, with no row group spanning two targets
+(so a reader's ``target_id = …`` filter skips the others by their statistics), row groups otherwise sized
+in bytes like the sink's, duplicate rows (same
 ``(bridge, camera, key columns)``) dropped. Its Arrow schema metadata keeps ``bridgecam.store.sources``,
 a JSON map ``{source key: [first, last]}``, so the sink still deduplicates a late redelivery against it.
 
@@ -67,6 +69,7 @@ from bridgecam.store.parquet_sink import (
     parse_part_name,
     part_file_name,
     source_hash,
+    write_parquet,
 )
 
 log = logging.getLogger(__name__)
@@ -215,7 +218,8 @@ def _widen(sources: dict[str, list[int]], key: str, lo: int, hi: int) -> None:
     sources[key] = [lo, hi] if cur is None else [min(cur[0], lo), max(cur[1], hi)]
 
 
-Output = tuple[str, pa.Table, int, str]  # file name, rows, rows per row group, order column
+Output = tuple[str, pa.Table, int, str, str | None]  # file name, rows, rows per group, order column, cluster
+CLUSTER_COLUMN = "target_id"  # compacted files of streams that have it: sorted by it, one row group per target
 
 
 def _outputs(sink: ParquetSink, stream: str, table: pa.Table, hours: set[int]) -> list[Output]:
@@ -232,12 +236,14 @@ def _outputs(sink: ParquetSink, stream: str, table: pa.Table, hours: set[int]) -
         rows = table.filter(pa.array(hour_of == h))
         if rows.num_rows == 0:
             continue
-        rows = rows.sort_by([(layout.order_column, "ascending"), (layout.time_column, "ascending")])
+        cluster = CLUSTER_COLUMN if CLUSTER_COLUMN in rows.schema.names else None
+        by = [c for c in (cluster, layout.order_column, layout.time_column) if c]
+        rows = rows.sort_by([(c, "ascending") for c in dict.fromkeys(by)])
         order = pc.cast(rows[layout.order_column], pa.int64())
         name = part_file_name(
             stream, pc.min(order).as_py(), pc.max(order).as_py(), src, digits=digits, hour=int(h % 24)
         )
-        out.append((name, rows, rows_per_group, layout.order_column))
+        out.append((name, rows, rows_per_group, layout.order_column, cluster))
     return out
 
 
@@ -304,11 +310,11 @@ def _swap_local(sink: ParquetSink, partition: str, chosen: list[_File], outputs:
     for entry in os.scandir(partition):
         if entry.is_file() and entry.name not in gone:
             os.link(entry.path, new / entry.name)
-    for name, rows, per_group, order_column in outputs:
+    for name, rows, per_group, order_column, cluster in outputs:
         tmp = new / f".{name}.tmp"
-        opts = sink._parquet_options(rows.schema, order_column)
+        opts = sink._parquet_options(rows.schema, order_column, cluster)
         with open(tmp, "wb") as fh:
-            pq.write_table(rows, fh, row_group_size=per_group, **opts)  # type: ignore[arg-type]
+            write_parquet(rows, fh, per_group, opts, cluster)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, new / name)
@@ -334,8 +340,8 @@ def _replace_remote(
     }
     with sink.fs.open_output_stream(intent_path) as f:
         f.write(json.dumps(intent).encode())
-    for name, rows, per_group, order_column in outputs:
-        sink._write_file(rows, join(partition, name), per_group, order_column)
+    for name, rows, per_group, order_column, cluster in outputs:
+        sink._write_file(rows, join(partition, name), per_group, order_column, cluster=cluster)
     fault("uploaded")
     _delete(sink.fs, [p for p in intent["inputs"] if p not in intent["outputs"]])
     sink.fs.delete_file(intent_path)

@@ -528,7 +528,8 @@ class ParquetSink:
                 return True
         return False
 
-    def _parquet_options(self, schema: pa.Schema, order_column: str) -> dict[str, object]:
+    def _parquet_options(self, schema: pa.Schema, order_column: str, cluster: str | None = None) -> dict[str, object]:
+        first = [cluster] if cluster else []
         return {
             "compression": self.compression,
             "compression_level": self.compression_level,
@@ -536,11 +537,14 @@ class ParquetSink:
             "write_statistics": True,
             "write_page_index": True,
             "store_schema": True,
-            "sorting_columns": [pq.SortingColumn(schema.get_field_index(order_column))],
+            "sorting_columns": [pq.SortingColumn(schema.get_field_index(c)) for c in [*first, order_column]],
         }
 
-    def _write_file(self, table: pa.Table, final: str, rows_per_group: int, order_column: str) -> None:
-        opts = self._parquet_options(table.schema, order_column)
+    def _write_file(
+        self, table: pa.Table, final: str, rows_per_group: int, order_column: str, *, cluster: str | None = None
+    ) -> None:
+        """Write ``table`` to ``final`` durably; ``cluster``: rows sorted by it, one row group per value run."""
+        opts = self._parquet_options(table.schema, order_column, cluster)
         try:
             if self.local:
                 staging = Path(self.root) / STAGING_DIR
@@ -548,7 +552,7 @@ class ParquetSink:
                 tmp = staging / f"{final.rsplit('/', 1)[-1]}.{uuid.uuid4().hex[:12]}.tmp"
                 try:
                     with open(tmp, "wb") as f:
-                        pq.write_table(table, f, row_group_size=rows_per_group, **opts)  # type: ignore[arg-type]
+                        write_parquet(table, f, rows_per_group, opts, cluster)
                         f.flush()
                         os.fsync(f.fileno())
                     target = Path(final)
@@ -563,7 +567,7 @@ class ParquetSink:
                 # becomes visible only when complete, but pyarrow completes it even when a writer raises
                 # midway, so nothing is streamed from the Parquet writer itself
                 sink = pa.BufferOutputStream()
-                pq.write_table(table, sink, row_group_size=rows_per_group, **opts)  # type: ignore[arg-type]
+                write_parquet(table, sink, rows_per_group, opts, cluster)
                 data = sink.getvalue()
                 out = self.fs.open_output_stream(final)
                 out.write(data)
@@ -595,6 +599,19 @@ class ParquetSink:
             segment.name,
             target,
         )
+
+
+def write_parquet(
+    table: pa.Table, where: object, rows_per_group: int, opts: dict[str, object], cluster: str | None = None
+) -> None:
+    """``pq.write_table``; with ``cluster`` (rows sorted by that column), a row group never spans two values,
+    so a reader's filter on it skips the other values' row groups by their statistics."""
+    if cluster is None:
+        pq.write_table(table, where, row_group_size=rows_per_group, **opts)  # type: ignore[arg-type]
+        return
+    with pq.ParquetWriter(where, table.schema, **opts) as w:  # type: ignore[arg-type]
+        for start, stop in _group_bounds(table, (cluster,)):
+            w.write_table(table.slice(start, stop - start), row_group_size=rows_per_group)
 
 
 @contextlib.contextmanager
