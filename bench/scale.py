@@ -12,7 +12,7 @@ answers, cold and warm:
 - one target, one hour (``t_capture_ns`` row-group statistics within the day's files),
 - a whole day's mean per target (the full-scan figure for comparison).
 
-Results are fetched as Arrow (``fetch_arrow_table()``), as an analyst pulls rows into pandas or Polars; ``fetchall()``
+Results are fetched as Arrow (``to_arrow_table()``), as an analyst pulls rows into pandas or Polars; ``fetchall()``
 (250,000 Python tuples) adds about 1.5 s of Python object creation to the first query on this machine.
 
 Prints a table and writes ``bench/results/scale_lake.json``.
@@ -142,14 +142,16 @@ def build(root: Path, rows: int, cameras: int, days: int) -> dict[str, float]:
     }
 
 
-def timed(con: object, sql: str, repeats: int) -> tuple[list[float], object]:
-    out = []
+def timed(con: object, sql: str, repeats: int) -> tuple[list[float], list[float], object]:
+    """Wall seconds and CPU seconds (this process, all threads) of each of ``repeats`` runs, and the result."""
+    wall, cpu = [], []
     result = None
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        result = con.sql(sql).fetch_arrow_table()  # type: ignore[attr-defined]  # columnar, as Polars users fetch
-        out.append(time.perf_counter() - t0)
-    return out, result
+        t0, c0 = time.perf_counter(), time.process_time()
+        result = con.sql(sql).to_arrow_table()  # type: ignore[attr-defined]  # columnar, as Polars users fetch
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return wall, cpu, result
 
 
 def queries(root: Path, repeats: int) -> list[dict[str, object]]:
@@ -173,8 +175,8 @@ def queries(root: Path, repeats: int) -> list[dict[str, object]]:
     out = []
     for name, sql in cases.items():
         con = duckdb.connect()  # cold: a new connection (no cached metadata); OS page cache stays warm
-        cold, result = timed(con, sql, 1)
-        warm, _ = timed(con, sql, repeats)
+        cold, _, result = timed(con, sql, 1)
+        warm, warm_cpu, _ = timed(con, sql, repeats)
         out.append(
             {
                 "query": name,
@@ -182,6 +184,7 @@ def queries(root: Path, repeats: int) -> list[dict[str, object]]:
                 "cold_s": cold[0],
                 "warm_median_s": float(np.median(warm)),
                 "warm_max_s": float(np.max(warm)),
+                "warm_cpu_median_s": float(np.median(warm_cpu)),
             }
         )
     return out
@@ -197,14 +200,17 @@ def lake(args: argparse.Namespace) -> int:
     results = queries(root, args.repeats)
     load = os.getloadavg()
     print(f"lake: {built}; load average during the queries {load[0]:.1f} on {os.cpu_count()} cores (shared)")
-    print(f"{'query':36s} {'rows':>10s} {'cold s':>8s} {'warm med s':>10s} {'warm max s':>10s} {'<= 1 s':>6s}")
+    print(
+        f"{'query':36s} {'rows':>10s} {'cold s':>8s} {'warm med s':>10s} {'warm max s':>10s} {'CPU med s':>9s}"
+        f" {'<= 1 s':>6s}"
+    )
     for r in results:
         ok = "PASS" if r["cold_s"] <= 1.0 and r["warm_max_s"] <= 1.0 else "FAIL"  # type: ignore[operator]
         if not str(r["query"]).startswith("one target"):
             ok = "-"
         print(
             f"{r['query']:36s} {r['rows_returned']:>10d} {r['cold_s']:8.3f} {r['warm_median_s']:10.3f}"
-            f" {r['warm_max_s']:10.3f} {ok:>6s}"
+            f" {r['warm_max_s']:10.3f} {r['warm_cpu_median_s']:9.3f} {ok:>6s}"
         )
     RESULTS.mkdir(exist_ok=True)
     out = {
