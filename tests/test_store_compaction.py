@@ -234,3 +234,20 @@ def test_a_crowded_partition_is_compacted_after_a_commit(tmp_path: Path) -> None
     assert compaction.compact_crowded(sink, paths, max_files=12).files_in == 0
     rep = compaction.compact_crowded(sink, paths, max_files=8)
     assert rep.partitions == 1 and len(_parts(root)) == 2 and _duckdb_keys(root) == _expected(range(12))
+
+
+def test_without_an_atomic_directory_swap_the_intent_log_keeps_every_row_once(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    root = tmp_path / "store"
+    _fill(root, tmp_path, range(40))
+
+    def no_exchange(a: str, b: str) -> None:
+        raise OSError(22, "renameat2(RENAME_EXCHANGE): Invalid argument")  # EINVAL, as on a filesystem without it
+
+    monkeypatch.setattr(compaction, "_exchange", no_exchange)
+    monkeypatch.setattr(compaction, "_EXCHANGE_WORKS", {})
+    compact(ParquetSink(root))
+    assert len(_parts(root)) == 2 and _duckdb_keys(root) == _expected(range(40))
+    assert not [d for d in (root / STAGING_DIR).iterdir() if d.is_dir()]
+    assert not list((root / compaction.INTENT_DIR).glob("*.json"))

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import errno
 import json
 import logging
 import os
@@ -110,6 +111,13 @@ class _File:
     path: str
     name: PartName
     hours: tuple[int, ...]  # absolute hours (ns // NS_PER_HOUR) the file's rows touch
+
+
+class _NoExchange(OSError):
+    """The filesystem cannot swap two directories atomically."""
+
+
+_EXCHANGE_WORKS: dict[str, bool] = {}
 
 
 def _no_fault(step: str) -> None:
@@ -278,8 +286,13 @@ def compact_partition(sink: ParquetSink, partition: str, *, fault: Fault = _no_f
         )
         if report.rows_out != table.num_rows:
             raise CompactionError(f"{partition}: {table.num_rows} rows merged but {report.rows_out} placed in hours")
-        if sink.local:
-            _swap_local(sink, partition, chosen, outputs, fault)
+        if sink.local and _EXCHANGE_WORKS.get(sink.root, True):
+            try:
+                _swap_local(sink, partition, chosen, outputs, fault)
+            except _NoExchange as exc:  # e.g. a filesystem without RENAME_EXCHANGE: the intent-log path
+                log.warning("compaction: %s; using the intent log (a reader may briefly see both sets)", exc)
+                _EXCHANGE_WORKS[sink.root] = False
+                _replace_remote(sink, partition, chosen, outputs, fault)
         else:
             _replace_remote(sink, partition, chosen, outputs, fault)
     log.info(
@@ -320,7 +333,13 @@ def _swap_local(sink: ParquetSink, partition: str, chosen: list[_File], outputs:
         os.replace(tmp, new / name)
     fsync_dir(new)
     fault("staged")
-    _exchange(str(new), partition)
+    try:
+        _exchange(str(new), partition)
+    except OSError as exc:
+        shutil.rmtree(new, ignore_errors=True)
+        if exc.errno in (errno.EINVAL, errno.ENOSYS, errno.ENOTSUP, errno.EXDEV):
+            raise _NoExchange(str(exc)) from exc
+        raise
     fsync_dir(Path(partition).parent)
     fsync_dir(staging)
     fault("swapped")
@@ -338,10 +357,18 @@ def _replace_remote(
         "inputs": [f.path for f in chosen],
         "outputs": [join(partition, name) for name, *_ in outputs],
     }
-    with sink.fs.open_output_stream(intent_path) as f:
-        f.write(json.dumps(intent).encode())
+    if sink.local:  # the fallback for a local filesystem without RENAME_EXCHANGE: the intent must be durable
+        Path(intents).mkdir(parents=True, exist_ok=True)
+        with open(intent_path, "wb") as fh:
+            fh.write(json.dumps(intent).encode())
+            fh.flush()
+            os.fsync(fh.fileno())
+        fsync_dir(intents)
+    else:
+        with sink.fs.open_output_stream(intent_path) as f:
+            f.write(json.dumps(intent).encode())
     for name, rows, per_group, order_column, cluster in outputs:
-        sink._write_file(rows, join(partition, name), per_group, order_column, cluster=cluster)
+        sink._write_file(rows, join(partition, name), per_group, order_column, cluster=cluster, lock=False)
     fault("uploaded")
     _delete(sink.fs, [p for p in intent["inputs"] if p not in intent["outputs"]])
     sink.fs.delete_file(intent_path)

@@ -541,9 +541,19 @@ class ParquetSink:
         }
 
     def _write_file(
-        self, table: pa.Table, final: str, rows_per_group: int, order_column: str, *, cluster: str | None = None
+        self,
+        table: pa.Table,
+        final: str,
+        rows_per_group: int,
+        order_column: str,
+        *,
+        cluster: str | None = None,
+        lock: bool = True,
     ) -> None:
-        """Write ``table`` to ``final`` durably; ``cluster``: rows sorted by it, one row group per value run."""
+        """Write ``table`` to ``final`` durably; ``cluster``: rows sorted by it, one row group per value run.
+
+        ``lock=False``: the caller holds :func:`commit_lock` already (compaction).
+        """
         opts = self._parquet_options(table.schema, order_column, cluster)
         try:
             if self.local:
@@ -556,7 +566,7 @@ class ParquetSink:
                         f.flush()
                         os.fsync(f.fileno())
                     target = Path(final)
-                    with commit_lock(self.root):
+                    with commit_lock(self.root) if lock else contextlib.nullcontext():
                         _makedirs_durable(target.parent)
                         os.replace(tmp, target)
                         fsync_dir(target.parent)

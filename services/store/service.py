@@ -107,7 +107,10 @@ class Store:
             for j in self.journals.values():
                 self.sink.flush(j)
                 j.close()
-            compact(self.sink)  # a clean shutdown leaves one file per stream, camera and hour
+            try:
+                compact(self.sink)  # a clean shutdown leaves one file per stream, camera and hour
+            except Exception:  # the data is committed already; compaction is retried at the next start
+                log.exception("store: compaction at shutdown failed")
 
 
 def parse_parameters(text: str) -> dict[str, str]:
