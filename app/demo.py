@@ -22,6 +22,7 @@ import pyarrow.dataset as ds
 from bridgecam.app.run import service_specs, stop_pipeline
 from bridgecam.app.supervisor import ServiceSpec, Supervisor, bridgecam_argv
 from bridgecam.common.net import free_port
+from bridgecam.common.progress import Progress
 from bridgecam.common.runtime import Message, Service
 from bridgecam.common.zconfig import zenoh_config
 from bridgecam.schemas import messages
@@ -39,6 +40,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--web", action="store_true", help="serve the rerun web viewer instead of writing an .rrd")
     p.add_argument("--web-port", type=int, default=9090)
     p.add_argument("--timeout-s", type=float, default=300.0, help="give up waiting for the pipeline after this")
+    p.add_argument("--notify-webhook", metavar="URL", default=None, help="also run notify, alarms POSTed to URL")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -56,6 +58,8 @@ def run(args: argparse.Namespace) -> int:
     data["detect"] = {**data.get("detect", {}), "roi_margin_px": 24}
     meas = [t.id for t in site.targets if t.role.value == "measuring"]
     data["alarms"] = [{"target": meas[len(meas) // 2], "max_abs_mm": 4.0, "max_rate_mm_per_s": 400.0}] if meas else []
+    if args.notify_webhook:
+        data["notify"] = {"webhooks": [args.notify_webhook], "retry_initial_s": 0.5, "retry_max_s": 4.0}
     from bridgecam.schemas.site import parse_site
 
     site = parse_site(data)
@@ -83,6 +87,9 @@ def run(args: argparse.Namespace) -> int:
     if args.web:
         extra["view"] = ["--web-port", str(args.web_port)]
     specs = service_specs(str(site_path), endpoint, ns, out / "logs", extra)
+    if args.notify_webhook:  # alarms to a person: bridgecam notify, its state beside the demo's data
+        argv = bridgecam_argv("notify", str(site_path), "--connect", endpoint, "--state-dir", str(out / "notify"))
+        specs.append(ServiceSpec("notify", argv, stop_order=5, log_path=out / "logs" / "notify.log"))
     print(
         f"bridgecam demo: router on {endpoint}; services: {', '.join(s.name for s in specs)}; "
         f"{n_frames} frames of '{args.scenario}' ({n_frames / scene.fps:.0f} s at {scene.fps:g} fps)",
@@ -111,6 +118,7 @@ def run(args: argparse.Namespace) -> int:
         sup = Supervisor(specs)
         sup.start()
         state = {"last_print": 0.0, "finished_at": None, "last_count": -1, "stall_since": time.monotonic()}
+        bar = Progress(n_frames, "demo", unit="frame", logger=log, log_every_s=3.0)
 
         def loop() -> bool:
             sup.poll()
@@ -118,9 +126,7 @@ def run(args: argparse.Namespace) -> int:
             with lock:
                 n = len(seen)
                 finished = any(e.kind == "source_finished" for e in events)
-            if now - state["last_print"] > 3.0:
-                state["last_print"] = now
-                print(f"  {now - t0:5.1f} s: {n}/{n_frames} frames compensated", flush=True)
+            bar.set(n)
             if n != state["last_count"]:
                 state["last_count"], state["stall_since"] = n, now
             if n >= n_frames:
@@ -134,6 +140,7 @@ def run(args: argparse.Namespace) -> int:
             return True
 
         watcher.run(loop)
+        bar.close()
         if args.web:
             print(f"serving the rerun web viewer on http://127.0.0.1:{args.web_port} — Ctrl-C to stop", flush=True)
             try:

@@ -21,7 +21,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from bridgecam.app.pipeline import MeasurementPipeline
-from bridgecam.capture.sources import BadFrame, Frame, SourceError, folder_frames, video_frames
+from bridgecam.capture.sources import IMAGE_SUFFIXES, BadFrame, Frame, SourceError, folder_frames, video_frames
+from bridgecam.common.progress import Progress
 from bridgecam.detect.frameview import FrameShapeError, FullFrame
 from bridgecam.schemas import messages
 from bridgecam.schemas.site import SiteConfig, SiteConfigError, load_site
@@ -82,12 +83,19 @@ def frames_from(source: str, fps: float) -> Iterator[Frame | BadFrame]:
     return video_frames(str(p), fps)
 
 
+def count_frames(source: str) -> int | None:
+    """Frames of an image folder, for the progress bar's ETA; None for a video (its rate is still shown)."""
+    p = Path(source)
+    if p.is_dir():
+        return sum(1 for f in p.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES) or None
+    return None
+
+
 def process(
     site: SiteConfig,
     source: str,
     out: Path,
     max_frames: int | None = None,
-    progress_every: int = 100,
 ) -> ProcessSummary:
     """Detect and compensate every frame of ``source``; write Parquet to ``out``."""
     out.mkdir(parents=True, exist_ok=True)
@@ -115,9 +123,11 @@ def process(
             )
         )
 
+    bar = Progress(max_frames or count_frames(source), "process", unit="frame", logger=log)
     for item in frames_from(source, site.camera.fps):
         if max_frames is not None and n + n_bad >= max_frames:
             break
+        bar.update(1, rejected=n_bad)
         if isinstance(item, BadFrame):
             n_bad += 1
             reject(item, item.reason)
@@ -138,9 +148,7 @@ def process(
                     result.events, bridge, camera, t_ns=result.t_capture_ns, seq=result.seq, service="process"
                 )
             )
-        if progress_every and n % progress_every == 0:
-            rate = n / max(time.monotonic() - t0, 1e-9)
-            log.info("processed %d frames (%.1f frames/s), %d rejected", n, rate, n_bad)
+    bar.close()
     for w in writers.values():
         w.close()
     summary = ProcessSummary(

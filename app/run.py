@@ -1,6 +1,7 @@
 """``bridgecam run SITE.toml``: every service of a site as a separate supervised process.
 
-Starts (optionally) a router, then store, view, compensate, detect and capture, each ``bridgecam <service>``
+Starts (optionally) a router, then store, view, compensate, detect and capture (and notify when the site's
+``[notify]`` table names a webhook or an SMTP server), each ``bridgecam <service>``
 in its own process talking over Zenoh. A crashed service is restarted with back-off and the restart is published
 as an ``events`` record (kind ``service_restarted``) by the supervisor's own Zenoh session, so the store keeps it.
 SIGINT/SIGTERM stop the services in pipeline order (capture first) so each drains its queue and flushes.
@@ -107,6 +108,9 @@ def run(args: argparse.Namespace) -> int:
 
 def supervise(site: SiteConfig, args: argparse.Namespace, endpoint: str, logs: Path, router: Supervisor | None) -> int:
     specs = service_specs(args.site, endpoint, args, logs)
+    if site.notify.webhooks or site.notify.smtp_host:  # alarms reach people: bridgecam notify (services/notify)
+        notify = bridgecam_argv("notify", args.site, "--connect", endpoint)
+        specs.append(ServiceSpec("notify", notify, stop_order=5, log_path=logs / "notify.log"))
     with make_service("supervisor", site, args) as svc:
         sup = Supervisor(
             specs,

@@ -195,6 +195,70 @@ class CompensationConfig(_Strict):
     )
 
 
+_KEY_FORBIDDEN = set("*$?#")
+
+
+class NotifyConfig(_Strict):
+    """Where alarms go (``bridgecam notify``): webhooks, e-mail over SMTP and a Zenoh key, with retries."""
+
+    webhooks: list[str] = Field(default_factory=list, description="http(s) URLs that get a JSON POST per notification")
+    webhook_timeout_s: float = Field(default=5.0, gt=0, le=120, description="timeout of one webhook request")
+    smtp_host: str | None = Field(default=None, description="SMTP server; e-mail is off when unset")
+    smtp_port: int = Field(default=25, ge=1, le=65535, description="SMTP port")
+    smtp_from: str | None = Field(default=None, description="sender address (required with smtp_host)")
+    smtp_to: list[str] = Field(default_factory=list, description="recipients (at least one with smtp_host)")
+    smtp_starttls: bool = Field(default=False, description="upgrade the connection with STARTTLS")
+    smtp_user: str | None = Field(default=None, description="SMTP login user (password from smtp_password_env)")
+    smtp_password_env: str | None = Field(default=None, description="environment variable holding the password")
+    zenoh: bool = Field(default=True, description="also publish each notification as JSON on zenoh_key")
+    zenoh_key: str | None = Field(
+        default=None, description="Zenoh key of the notifications (default bridgecam/<bridge>/<camera>/notifications)"
+    )
+    retry_attempts: int = Field(default=6, ge=1, le=100, description="delivery attempts per notification and sink")
+    retry_initial_s: float = Field(default=1.0, gt=0, le=3600, description="first retry delay; doubles each time")
+    retry_max_s: float = Field(default=60.0, gt=0, le=86400, description="longest retry delay")
+    clear_hold_s: float = Field(
+        default=0.0, ge=0, le=86400, description="an alarm raised again within this long after clearing is one episode"
+    )
+    reminder_s: float | None = Field(
+        default=None, gt=0, description="repeat an open, unacknowledged episode this often (off when unset)"
+    )
+
+    @field_validator("webhooks")
+    @classmethod
+    def _urls(cls, v: list[str]) -> list[str]:
+        for url in v:
+            scheme, sep, rest = url.partition("://")
+            if scheme not in ("http", "https") or not sep or not rest.split("/")[0]:
+                raise ValueError(f"webhook {url!r} is not an http:// or https:// URL with a host")
+        return v
+
+    @field_validator("smtp_to")
+    @classmethod
+    def _addresses(cls, v: list[str]) -> list[str]:
+        for a in v:
+            if "@" not in a or a.startswith("@") or a.endswith("@") or " " in a:
+                raise ValueError(f"{a!r} is not an e-mail address")
+        return v
+
+    @field_validator("zenoh_key")
+    @classmethod
+    def _key(cls, v: str | None) -> str | None:
+        if v is not None and (not v or set(v) & _KEY_FORBIDDEN or v.startswith("/") or v.endswith("/") or "//" in v):
+            raise ValueError(f"{v!r} is not a concrete Zenoh key (no wildcards, no empty chunks)")
+        return v
+
+    @model_validator(mode="after")
+    def _smtp(self) -> NotifyConfig:
+        if self.smtp_host is not None and (not self.smtp_from or not self.smtp_to):
+            raise ValueError("smtp_host needs smtp_from and at least one smtp_to address")
+        if self.smtp_from is not None and "@" not in self.smtp_from:
+            raise ValueError(f"smtp_from {self.smtp_from!r} is not an e-mail address")
+        if self.retry_initial_s > self.retry_max_s:
+            raise ValueError("retry_initial_s must not exceed retry_max_s")
+        return self
+
+
 class SiteConfig(_Strict):
     bridge: ID = Field(description="bridge id (a Zenoh key chunk and Parquet partition)")
     camera: CameraConfig = Field(description="[camera] table")
@@ -204,6 +268,7 @@ class SiteConfig(_Strict):
     source: SourceConfig = Field(default=SourceConfig(), description="[source] table")
     detect: DetectConfig = Field(default=DetectConfig(), description="[detect] table")
     compensation: CompensationConfig = Field(default=CompensationConfig(), description="[compensation] table")
+    notify: NotifyConfig = Field(default=NotifyConfig(), description="[notify] table (bridgecam notify)")
 
     @model_validator(mode="after")
     def _consistent(self) -> SiteConfig:

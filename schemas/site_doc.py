@@ -23,6 +23,7 @@ SECTIONS: list[tuple[str, type[BaseModel], str]] = [
     ("[source]", s.SourceConfig, "Where frames come from."),
     ("[detect]", s.DetectConfig, "Detection and tracking."),
     ("[compensation]", s.CompensationConfig, "Camera-motion compensation (METHOD.md §3–4)."),
+    ("[notify]", s.NotifyConfig, "Alarm notifications: webhooks, e-mail, a Zenoh key (`bridgecam notify`)."),
 ]
 
 

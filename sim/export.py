@@ -13,6 +13,7 @@ import argparse
 import logging
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -151,15 +152,31 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit(f"bridgecam sim: unknown scenario {args.scenario!r}; use --list")
     overrides = {} if args.seed is None else {"seed": args.seed}
 
+    bar = _progress(args.scenario)
+
     def report(done: int, total: int) -> None:
-        if done == total or done % 50 == 0:
+        if bar is not None:
+            bar.total = total
+            bar.set(done)
+        elif done == total or done % 50 == 0:
             log.info("frame %d/%d", done, total)
 
     region = tuple(args.region) if args.region else None
     export_scenario(
         args.scenario, args.outdir, frames=args.frames, every=args.every, region=region, progress=report, **overrides
     )
+    if bar is not None:
+        bar.close()
     return 0
+
+
+def _progress(desc: str) -> Any:
+    """The shared progress bar of ``bridgecam-common`` (installed with the ``bridgecam`` command), else None."""
+    try:
+        from bridgecam.common.progress import Progress
+    except ImportError:
+        return None
+    return Progress(None, f"sim {desc}", unit="frame", logger=log)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

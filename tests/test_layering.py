@@ -25,8 +25,13 @@ LAYERS: dict[str, tuple[str, set[str], set[str]]] = {
     "services/compensate": ("compensate", {"schemas", "common"}, set()),
     "services/store": ("store", {"schemas", "common"}, set()),
     "services/view": ("view", {"schemas", "common"}, set()),
-    "sim": ("sim", {"schemas"}, set()),
-    "app": ("app", {"schemas", "common", "capture", "detect", "compensate", "store", "view", "sim"}, set()),
+    "services/notify": ("notify", {"schemas", "common"}, set()),
+    "sim": ("sim", {"schemas"}, {"common"}),  # the progress bar, when the bridgecam command is installed
+    "app": (
+        "app",
+        {"schemas", "common", "capture", "detect", "compensate", "store", "view", "notify", "sim"},
+        set(),
+    ),
 }
 # import name -> distribution name, for the third-party packages the distributions use
 DIST_OF = {
@@ -38,9 +43,13 @@ DIST_OF = {
     "scipy": "scipy",
     "numba": "numba",
     "rerun": "rerun-sdk",
+    "matplotlib": "matplotlib",
 }
 
-OPTIONAL = {"pandas"}  # probed inside a function and used only when present (a nicer table in `bridgecam query`)
+OPTIONAL = {
+    "pandas",
+    "tqdm",
+}  # probed inside a function, used only when present (`bridgecam query`'s table, progress bars)
 
 
 def _imports(path: Path) -> list[tuple[str, bool]]:

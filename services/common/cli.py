@@ -28,10 +28,13 @@ PROVIDER: dict[str, str] = {
     "query": "services/store",
     "view": "services/view",
     "router": "services/common",
+    "status": "services/common",
+    "notify": "services/notify",
     "sim": "sim",
     "demo": "app",
     "run": "app",
     "process": "app",
+    "report": "app",
 }
 
 
