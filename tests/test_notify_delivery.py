@@ -200,8 +200,12 @@ def test_the_service_delivers_every_alarm_once_survives_a_replay_and_honours_an_
                 proc.send_signal(signal.SIGTERM)
                 assert proc.wait(30) == 0
                 _wait_token(comp.session, keys.live("notify"), present=False)
+                restart_at = log.stat().st_size
                 proc = _start_notify(site, router_endpoint, state, log)
                 _wait_token(comp.session, keys.live("notify"))
+                # it did get the replay (6 events, all ignored), and notified nobody
+                wait_until(lambda: "6 in all" in log.read_text()[restart_at:], what="the replayed events")
+                assert len(hook.bodies()) == 5
                 # the acknowledgement goes through the running service (it waits for its token, then asks)
                 ack = subprocess.run(
                     _bridgecam("notify", str(site), "--connect", router_endpoint, "--ack", open_ep, "--by", "alice"),

@@ -124,6 +124,8 @@ class Notifier:
                 notifications_key(svc.keys, cfg),
                 encoding=zenoh.Encoding.APPLICATION_JSON,
                 cache=zext.CacheConfig(256),
+                sample_miss_detection=zext.MissDetectionConfig(heartbeat=None, sporadic_heartbeat=0.5),
+                publisher_detection=True,
                 congestion_control=zenoh.CongestionControl.BLOCK,
                 priority=zenoh.Priority.DATA_HIGH,
                 express=True,
@@ -151,7 +153,14 @@ class Notifier:
     def on_events(self, msg: Message) -> None:
         bridge = msg.batch.column("bridge")[0].as_py() if msg.batch.num_rows else self.svc.keys.bridge
         camera = msg.batch.column("camera")[0].as_py() if msg.batch.num_rows else self.svc.keys.camera
+        before = self.book.suppressed
         self.dispatch(self.book.on_events(messages.events_from_table(msg.batch), bridge, camera))
+        if self.book.suppressed > before:
+            log.info(
+                "notify: %d alarm event(s) ignored (seen before, or older than their episode); %d in all",
+                self.book.suppressed - before,
+                self.book.suppressed,
+            )
 
     def on_tick(self) -> None:
         self.dispatch(self.book.tick())
