@@ -28,9 +28,18 @@ def format_eta(seconds: float) -> str:
     return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
 
 
-def progress_line(desc: str, done: int, total: int | None, elapsed_s: float, unit: str = "item", **extra: Any) -> str:
-    """One plain progress line with the rate over the elapsed time and, with a total, percent and ETA."""
-    rate = done / elapsed_s if elapsed_s > 0 else 0.0
+def progress_line(
+    desc: str,
+    done: int,
+    total: int | None,
+    elapsed_s: float,
+    unit: str = "item",
+    rate: float | None = None,
+    **extra: Any,
+) -> str:
+    """One plain progress line: the rate (default: over the elapsed time) and, with a total, percent and ETA."""
+    if rate is None:
+        rate = done / elapsed_s if elapsed_s > 0 else 0.0
     units = unit if unit.endswith("s") else unit + "s"
     if total:
         eta = (total - done) / rate if rate > 0 else float("inf")
@@ -84,6 +93,7 @@ class Progress:
         self.log = logger or logging.getLogger(f"bridgecam.progress.{desc}")
         self.t0 = time.monotonic()
         self._last_log = self.t0
+        self._last_done = 0
         self._extra: dict[str, Any] = {}
         self._bar: Any = None
         if use_bar(stream) if bar is None else bar:
@@ -109,11 +119,15 @@ class Progress:
             return
         now = time.monotonic()
         if now - self._last_log >= self.log_every_s:
-            self._last_log = now
-            self.log.info("%s", self.line())
+            # the rate since the last line (start-up and slow phases do not linger in the ETA)
+            rate = (self.done - self._last_done) / (now - self._last_log) if now > self._last_log else None
+            self._last_log, self._last_done = now, self.done
+            self.log.info("%s", self.line(rate))
 
-    def line(self) -> str:
-        return progress_line(self.desc, self.done, self.total, time.monotonic() - self.t0, self.unit, **self._extra)
+    def line(self, rate: float | None = None) -> str:
+        """The plain line; ``rate`` default: the average since the start."""
+        elapsed = time.monotonic() - self.t0
+        return progress_line(self.desc, self.done, self.total, elapsed, self.unit, rate, **self._extra)
 
     def close(self) -> None:
         if self._bar is not None:
