@@ -196,7 +196,7 @@ def cameras_of(fs: pafs.FileSystem, root: str, bridge: str) -> list[str]:
 def _choose_method(methods: set[str], asked: str | None) -> str:
     if asked is not None:
         if asked not in methods:
-            raise ReportError(f"no rows of method {asked!r} in the period (found {sorted(methods)})")
+            raise ReportError(f"no rows of method {asked!r} in the first window with data (found {sorted(methods)})")
         return asked
     for m in METHOD_PREFERENCE:
         if m in methods:
@@ -239,7 +239,7 @@ def build_report(
     step = int(window_s * 1e9)
     starts = list(range(t_from_ns, t_to_ns, step))
     acc: dict[str, TargetAccumulator] = {}
-    chosen: str | None = method
+    chosen: str | None = None
     bar = Progress(len(starts), "report", unit="window", logger=log)
     for w0 in starts:
         w1 = min(w0 + step, t_to_ns)
@@ -247,7 +247,7 @@ def build_report(
         bar.update(1)
         if table.num_rows == 0:
             continue
-        if chosen is None or chosen not in set(table.column("method").unique().to_pylist()):
+        if chosen is None:  # the first window with data decides; later windows without that method add nothing
             chosen = _choose_method(set(table.column("method").unique().to_pylist()), method)
         table = table.filter(pc.equal(table.column("method"), chosen))
         for tid in table.column("target_id").unique().to_pylist():
@@ -379,13 +379,13 @@ def _plots(a: TargetAccumulator, rep: TargetReport, psd: Any, px: Any, py: Any) 
     fig, axes = plt.subplots(2, 1, figsize=(10, 5.5), sharex=True)
     for ax, axis in zip(axes, ("x", "y")):
         t, lo, mean, hi = a.env[f"raw_d{axis}_mm"].curves()
-        ax.plot(_times(t), mean, color="0.6", lw=0.8, label="raw (Eq. 2, no compensation)")
+        ax.fill_between(_times(t), lo, hi, color="0.55", alpha=0.5, lw=0.5, label="raw (Eq. 2, no compensation)")
         t, lo, mean, hi = a.env[f"d{axis}_mm"].curves()
         tb, _, band, _ = a.env[f"band_d{axis}"].curves()
         if tb.size == t.size:
-            ax.fill_between(_times(t), mean - band, mean + band, color="tab:blue", alpha=0.25, lw=0, label="±2σ")
-        ax.fill_between(_times(t), lo, hi, color="tab:blue", alpha=0.15, lw=0)
-        ax.plot(_times(t), mean, color="tab:blue", lw=0.9, label=f"corrected ({rep.method})")
+            ax.fill_between(_times(t), lo - band, hi + band, color="tab:blue", alpha=0.2, lw=0, label="±2σ")
+        ax.fill_between(_times(t), lo, hi, color="tab:blue", alpha=0.7, lw=0.5, label=f"corrected ({rep.method})")
+        ax.plot(_times(t), mean, color="navy", lw=0.5)
         if a.threshold_mm is not None:
             for s in (-1, 1):
                 ax.axhline(s * a.threshold_mm, color="tab:red", lw=0.8, ls="--")
@@ -393,7 +393,9 @@ def _plots(a: TargetAccumulator, rep: TargetReport, psd: Any, px: Any, py: Any) 
         ax.grid(alpha=0.3)
     axes[0].legend(loc="upper right", fontsize=8)
     axes[1].set_xlabel("time (UTC)")
-    fig.suptitle(f"{a.target}: displacement")
+    fig.suptitle(
+        f"{a.target}: displacement (min-max per {(a.t1_ns - a.t0_ns) / 1e9 / a.env['dy_mm'].n:.2g} s, mean line)"
+    )
     imgs.append(_png(fig))
     if psd is not None and a.f_hz is not None:
         fig, ax = plt.subplots(figsize=(10, 3.5))
