@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from bridgecam.notify import message
-from bridgecam.notify.delivery import retry_delays
+from bridgecam.notify.delivery import redact, retry_delays
 from bridgecam.notify.episodes import EpisodeBook, alarm_of_clear, episode_id
 from bridgecam.schemas.messages import Event
 from bridgecam.schemas.site import SiteConfigError, parse_site
@@ -180,3 +180,11 @@ def test_the_notify_section_is_validated() -> None:
     ]:
         with pytest.raises(SiteConfigError, match=field.replace(".", r"\.")):
             parse_site(_site(bad))
+
+
+def test_webhook_credentials_never_reach_logs_or_the_dead_letter_file() -> None:
+    assert (
+        redact("https://user:s3cret@hooks.example.org:8443/b01/hook?token=abc")
+        == "https://hooks.example.org:8443/b01/hook"
+    )
+    assert redact("http://127.0.0.1:8080/hook") == "http://127.0.0.1:8080/hook"

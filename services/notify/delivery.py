@@ -17,6 +17,7 @@ import smtplib
 import threading
 import time
 import urllib.error
+import urllib.parse
 import urllib.request
 from collections import deque
 from collections.abc import Callable
@@ -38,6 +39,14 @@ def retry_delays(attempts: int, initial_s: float, max_s: float, factor: float = 
     if attempts < 1:
         raise ValueError("attempts must be >= 1")
     return [min(initial_s * factor**k, max_s) for k in range(attempts - 1)]
+
+
+def redact(url: str) -> str:
+    """``url`` without credentials and query (tokens often travel there), for logs and the dead-letter file."""
+    parts = urllib.parse.urlsplit(url)
+    host = parts.hostname or ""
+    netloc = f"{host}:{parts.port}" if parts.port else host
+    return urllib.parse.urlunsplit((parts.scheme, netloc, parts.path, "", ""))
 
 
 class DeliveryError(RuntimeError):
@@ -64,7 +73,7 @@ class WebhookSink:
     name: str = ""
 
     def __post_init__(self) -> None:
-        self.name = self.name or f"webhook {self.url}"
+        self.name = self.name or f"webhook {redact(self.url)}"
 
     def send(self, n: Notification) -> None:
         data = json.dumps(message.body(n), sort_keys=True).encode()
