@@ -20,7 +20,13 @@ import numpy as np
 import pyarrow.dataset as ds
 
 from bridgecam.app.run import service_specs, stop_pipeline
-from bridgecam.app.supervisor import ServiceSpec, Supervisor, bridgecam_argv
+from bridgecam.app.supervisor import (
+    ServiceSpec,
+    Supervisor,
+    bridgecam_argv,
+    sigterm_as_interrupt,
+    wait_listening,
+)
 from bridgecam.common.net import free_port
 from bridgecam.common.runtime import Message, Service
 from bridgecam.common.zconfig import zenoh_config
@@ -29,6 +35,8 @@ from bridgecam.schemas.keys import Keys
 from bridgecam.sim.scenarios import get_scenario, scene_site_config
 
 log = logging.getLogger("bridgecam.app.demo")
+
+STALL_S = 30.0  # after the source finished and capture exited: this long without a new frame means frames were lost
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -64,11 +72,6 @@ def run(args: argparse.Namespace) -> int:
 
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    router = Supervisor(
-        [ServiceSpec("router", bridgecam_argv("router", "--listen", endpoint), log_path=out / "logs" / "router.log")]
-    )
-    router.start()
-    time.sleep(0.5)
     sink = "web" if args.web else f"rrd:{out / 'bridgecam.rrd'}"
     ns = argparse.Namespace(
         root=str(out / "store"),
@@ -88,14 +91,50 @@ def run(args: argparse.Namespace) -> int:
         f"{n_frames} frames of '{args.scenario}' ({n_frames / scene.fps:.0f} s at {scene.fps:g} fps)",
         flush=True,
     )
-
-    seen: set[int] = set()
-    events: list[messages.Event] = []
-    lock = threading.Lock()
+    router = Supervisor(
+        [ServiceSpec("router", bridgecam_argv("router", "--listen", endpoint), log_path=out / "logs" / "router.log")]
+    )
+    sup = Supervisor(specs)
     t0 = time.monotonic()
-    keys = Keys(site.bridge, site.camera.id)
-    conf = zenoh_config({"connect": [endpoint]})
+    events: list[messages.Event] = []
+    # every exit path (end, exception, SIGINT or SIGTERM to this process) stops what was started; a SIGKILL of
+    # this process kills the children too (PR_SET_PDEATHSIG, see bridgecam.app.supervisor)
+    with sigterm_as_interrupt(), router, sup:
+        router.start()
+        router_proc = router.proc("router")
+        wait_listening(endpoint, router_proc)  # readiness: the router accepts connections (or it died: error)
+        codes, completed = _watch(args, site, endpoint, sup, n_frames, t0, events)
+    elapsed = time.monotonic() - t0
     code = 0
+    bad = {k: v for k, v in codes.items() if v not in (0, None)}
+    if bad:
+        print(f"services exited with errors: {bad} (logs in {out / 'logs'})")
+        code = 1
+    if not completed:
+        print("interrupted before the pipeline finished")
+        code = 1
+    lost, dups = report(out, scene, site, n_frames, elapsed, events)
+    if lost or dups:
+        print(f"FAILED: {lost} frames lost, {dups} duplicate rows")
+        code = 1
+    return code
+
+
+def _watch(
+    args: argparse.Namespace,
+    site: object,
+    endpoint: str,
+    sup: Supervisor,
+    n_frames: int,
+    t0: float,
+    events: list[messages.Event],
+) -> tuple[dict[str, int | None], bool]:
+    """Start the services and follow the displacements until every frame is in (or the source finished and
+    nothing more arrives); then stop the pipeline in order. Returns the exit codes and whether it completed."""
+    seen: set[int] = set()
+    lock = threading.Lock()
+    keys = Keys(site.bridge, site.camera.id)  # type: ignore[attr-defined]
+    conf = zenoh_config({"connect": [endpoint]})
     with Service("demo", keys, conf, health_period_s=5.0) as watcher:
 
         def on_disp(msg: Message) -> None:
@@ -108,9 +147,8 @@ def run(args: argparse.Namespace) -> int:
 
         watcher.subscribe("displacements", on_disp)
         watcher.subscribe("events", on_event)
-        sup = Supervisor(specs)
         sup.start()
-        state = {"last_print": 0.0, "finished_at": None, "last_count": -1, "stall_since": time.monotonic()}
+        state = {"last_print": 0.0, "last_count": -1, "stall_since": time.monotonic(), "completed": False}
 
         def loop() -> bool:
             sup.poll()
@@ -124,8 +162,10 @@ def run(args: argparse.Namespace) -> int:
             if n != state["last_count"]:
                 state["last_count"], state["stall_since"] = n, now
             if n >= n_frames:
+                state["completed"] = True
                 return False
-            if finished and now - state["stall_since"] > 5.0:
+            if finished and "capture" not in sup.alive() and now - state["stall_since"] > STALL_S:
+                state["completed"] = True
                 return False  # the source is done and nothing more arrives: some frames were lost
             if now - t0 > args.timeout_s:
                 print("  timed out waiting for the pipeline", flush=True)
@@ -134,31 +174,27 @@ def run(args: argparse.Namespace) -> int:
             return True
 
         watcher.run(loop)
-        if args.web:
+        if args.web and state["completed"]:
             print(f"serving the rerun web viewer on http://127.0.0.1:{args.web_port} — Ctrl-C to stop", flush=True)
             try:
                 while True:
                     time.sleep(1.0)
             except KeyboardInterrupt:
                 pass
-        sup.wait_exit("capture", 15.0)  # it exits by itself once its source is finished
+        if state["completed"]:
+            proc = sup.proc("capture")
+            if proc is not None:
+                proc.wait()  # it exits by itself once its source is finished and its queue is sent
         codes = stop_pipeline(sup, pause_s=0.5)
-    router.stop()
-    elapsed = time.monotonic() - t0
-    bad = {k: v for k, v in codes.items() if v not in (0, None)}
-    if bad:
-        print(f"services exited with errors: {bad} (logs in {out / 'logs'})")
-        code = 1
-    report(out, scene, site, n_frames, elapsed, events)
-    return code
+    return codes, bool(state["completed"])
 
 
-def report(out: Path, scene: object, site: object, n_frames: int, elapsed_s: float, events: list) -> None:
-    """Per-target RMSE against truth, read back from the stored Parquet files."""
+def report(out: Path, scene: object, site: object, n_frames: int, elapsed_s: float, events: list) -> tuple[int, int]:
+    """Per-target RMSE against truth, read back from the stored Parquet files; returns (frames lost, duplicates)."""
     root = out / "store" / "stream=displacements"
     if not root.exists():
         print("no displacements were stored")
-        return
+        return n_frames, 0
     table = ds.dataset(root, format="parquet", partitioning="hive").to_table()
     rows = table.to_pydict()
     truth_cache: dict[int, dict[str, np.ndarray]] = {}
@@ -204,3 +240,4 @@ def report(out: Path, scene: object, site: object, n_frames: int, elapsed_s: flo
         f"query:  duckdb -c \"select target_id, method, avg(dx_mm) from read_parquet('{out}/store/"
         f"stream=displacements/**/*.parquet', hive_partitioning=true) group by all\""
     )
+    return n_frames - len(seqs & set(range(n_frames))), n_dup

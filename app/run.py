@@ -13,13 +13,20 @@ import logging
 import time
 from pathlib import Path
 
-from bridgecam.app.supervisor import ServiceSpec, Supervisor, bridgecam_argv
+from bridgecam.app.supervisor import (
+    ServiceSpec,
+    Supervisor,
+    bridgecam_argv,
+    sigterm_as_interrupt,
+    wait_listening,
+)
 from bridgecam.common.svcargs import EXIT_CONFIG, add_service_arguments, load_site_or_exit, make_service
 from bridgecam.schemas.site import SiteConfig
 
 log = logging.getLogger("bridgecam.run")
 
 PIPELINE = ("capture", "detect", "compensate", "store", "view")
+DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -88,24 +95,26 @@ def run(args: argparse.Namespace) -> int:
         return EXIT_CONFIG
     logs = Path(args.logs)
     logs.mkdir(parents=True, exist_ok=True)
-    router_proc = None
+    if not args.router and not args.connect:
+        args.router = DEFAULT_ROUTER  # no router given: start one on the default loopback port
+    routers: list[ServiceSpec] = []
     if args.router:
-        router_proc = Supervisor(
-            [ServiceSpec("router", bridgecam_argv("router", "--listen", args.router), log_path=logs / "router.log")]
+        routers.append(
+            ServiceSpec("router", bridgecam_argv("router", "--listen", args.router), log_path=logs / "router.log")
         )
-        router_proc.start()
         endpoint = args.router.replace("[::]", "127.0.0.1").replace("0.0.0.0", "127.0.0.1")
         args.connect = [endpoint]
-        time.sleep(0.5)
-    elif args.connect:
-        endpoint = args.connect[0]
     else:
-        args.router = "tcp/127.0.0.1:7447"
-        return run(args)  # no router given: start one on the default loopback port
-    return supervise(site, args, endpoint, logs, router_proc)
+        endpoint = args.connect[0]
+    # every exit path stops what was started; children die with a SIGKILLed parent (bridgecam.app.supervisor)
+    with sigterm_as_interrupt(), Supervisor(routers) as router:
+        router.start()
+        if routers:
+            wait_listening(endpoint, router.proc("router"))
+        return supervise(site, args, endpoint, logs)
 
 
-def supervise(site: SiteConfig, args: argparse.Namespace, endpoint: str, logs: Path, router: Supervisor | None) -> int:
+def supervise(site: SiteConfig, args: argparse.Namespace, endpoint: str, logs: Path) -> int:
     specs = service_specs(args.site, endpoint, args, logs)
     with make_service("supervisor", site, args) as svc:
         sup = Supervisor(
@@ -114,23 +123,22 @@ def supervise(site: SiteConfig, args: argparse.Namespace, endpoint: str, logs: P
                 k, s, m, severity="warning" if "restart" in k or "fail" in k else "info"
             ),
         )
-        sup.start()
-        state = {"done_at": None}
+        with sup:
+            sup.start()
+            state = {"done_at": None}
 
-        def loop() -> bool:
-            sup.poll()
-            if args.exit_when_done and "capture" not in sup.alive():
-                if state["done_at"] is None:
-                    state["done_at"] = time.monotonic()
-                elif time.monotonic() - state["done_at"] > 5.0:
-                    return False
-            time.sleep(0.2)
-            return True
+            def loop() -> bool:
+                sup.poll()
+                if args.exit_when_done and "capture" not in sup.alive():
+                    if state["done_at"] is None:
+                        state["done_at"] = time.monotonic()
+                    elif time.monotonic() - state["done_at"] > 5.0:
+                        return False
+                time.sleep(0.2)
+                return True
 
-        code = svc.run(loop)
-        stop_pipeline(sup)
-    if router is not None:
-        router.stop()
+            code = svc.run(loop)
+            stop_pipeline(sup)
     return code
 
 

@@ -15,6 +15,7 @@ import numpy as np
 import polars as pl
 import pytest
 
+from bridgecam.app.supervisor import spawn, terminate
 from bridgecam.common.net import free_port
 from bridgecam.schemas.site import load_site, parse_site
 from bridgecam.sim.export import export_scenario
@@ -22,6 +23,18 @@ from bridgecam.sim.export import export_scenario
 pytestmark = pytest.mark.timeout(240)
 
 PY = sys.executable
+
+
+def wait_until(pred, timeout_s: float = 180.0, step_s: float = 0.2) -> bool:  # type: ignore[no-untyped-def]
+    """Poll a condition; the timeout is a hang guard for a loaded machine, not a readiness deadline."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(step_s)
+    return bool(pred())
+
+
 ENV = {**os.environ, "CI": "1", "BRIDGECAM_LOG": "INFO"}
 
 
@@ -121,53 +134,47 @@ def test_pier_and_central_routers_linked_carry_regions_of_interest_to_the_centra
     procs: dict[str, subprocess.Popen[bytes]] = {}
 
     def start(name: str, *args: str) -> None:
-        f = open(logs / f"{name}.log", "wb")
-        procs[name] = subprocess.Popen(
-            [PY, "-m", "bridgecam.common.cli", *args], stdout=f, stderr=subprocess.STDOUT, env=ENV
-        )
+        with open(logs / f"{name}.log", "wb") as f:
+            procs[name] = spawn([PY, "-m", "bridgecam.common.cli", *args], stdout=f, stderr=subprocess.STDOUT, env=ENV)
 
     try:
         start("router-central", "router", "--listen", f"tcp/127.0.0.1:{central}")
-        time.sleep(0.5)
         start("router-pier", "router", "--listen", f"tcp/127.0.0.1:{pier}", "--connect", f"tcp/127.0.0.1:{central}")
-        time.sleep(0.5)
+        # no waiting here: every client waits for its router with zenoh's own retry (DESIGN.md rule 14)
         c = ["--connect", f"tcp/127.0.0.1:{central}"]
         start("store", "store", site, *c, "--root", str(tmp_path / "store"), "--commit-s", "1")
         start("compensate", "compensate", site, *c)
         start("detect", "detect", site, *c)
         start("capture", "capture", site, "--connect", f"tcp/127.0.0.1:{pier}", "--roi")
-        assert procs["capture"].wait(timeout=120) == 0
-        time.sleep(3.0)
-        # the store's history queryable answers over Zenoh (through the central router)
-        q = _bc(
-            "query",
-            "--bridge",
-            "sim",
-            "--stream",
-            "displacements",
-            "--target",
-            "T3",
-            "--format",
-            "csv",
-            "--output",
-            str(tmp_path / "h.csv"),
-            "--connect",
-            f"tcp/127.0.0.1:{central}",
-            "--timeout-s",
-            "20",
-        )
+        assert procs["capture"].wait(timeout=180) == 0
+        # the store's history queryable answers over Zenoh (through the central router), journal tail included
+
+        def query() -> subprocess.CompletedProcess[str]:
+            return _bc(
+                "query",
+                "--bridge",
+                "sim",
+                "--stream",
+                "displacements",
+                "--target",
+                "T3",
+                "--format",
+                "csv",
+                "--output",
+                str(tmp_path / "h.csv"),
+                "--connect",
+                f"tcp/127.0.0.1:{central}",
+                check=False,
+            )
+
+        assert wait_until(lambda: query().returncode == 0 and pl.read_csv(tmp_path / "h.csv").height == 8 * 2)
         hist = pl.read_csv(tmp_path / "h.csv")
-        assert set(hist["target_id"].to_list()) == {"T3"} and hist.height == 8 * 2, q.stderr
+        assert set(hist["target_id"].to_list()) == {"T3"} and hist.height == 8 * 2
     finally:
         for name in ("capture", "detect", "compensate", "store", "router-pier", "router-central"):
             p = procs.get(name)
-            if p is not None and p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-                try:
-                    p.wait(timeout=20)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                time.sleep(0.3)
+            if p is not None:
+                terminate(p, 60.0, name)
     for name in ("detect", "compensate", "store"):
         assert procs[name].returncode == 0, (logs / f"{name}.log").read_text()[-3000:]
     df = _displacements(tmp_path / "store")
@@ -201,22 +208,29 @@ def test_a_crashed_service_is_restarted_and_the_restart_is_stored_as_an_event(re
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
     )
+
+    def compensate_pids() -> list[int]:
+        out = subprocess.run(
+            ["pgrep", "-f", f"bridgecam.common.cli compensate {recorded / 'site.toml'}"], capture_output=True, text=True
+        )
+        return [int(x) for x in out.stdout.split()]
+
+    def has_restart_event() -> bool:
+        try:
+            ev = duckdb.sql(
+                f"select kind, subject from read_parquet('{tmp_path}/store/stream=events/**/*.parquet', "
+                f"hive_partitioning=true)"
+            ).fetchall()
+        except duckdb.Error:
+            return False
+        return ("service_restarted", "compensate") in ev
+
     try:
-        deadline = time.monotonic() + 60
-        pid = None
-        while time.monotonic() < deadline and pid is None:
-            time.sleep(0.5)
-            out = subprocess.run(
-                ["pgrep", "-f", f"bridgecam.common.cli compensate {recorded / 'site.toml'}"],
-                capture_output=True,
-                text=True,
-            )
-            pids = [int(x) for x in out.stdout.split()]
-            pid = pids[0] if pids else None
-        assert pid is not None, "compensate never started"
-        time.sleep(2.0)
+        assert wait_until(lambda: bool(compensate_pids())), "compensate never started"
+        (pid,) = compensate_pids()
         os.kill(pid, signal.SIGKILL)
-        time.sleep(6.0)
+        assert wait_until(lambda: compensate_pids() not in ([], [pid]))  # restarted as a new process
+        assert wait_until(has_restart_event)  # committed by the store (it commits every 10 s)
     finally:
         proc.send_signal(signal.SIGTERM)
         out, _ = proc.communicate(timeout=60)
@@ -277,11 +291,8 @@ def test_detect_service_rejects_bad_frames_counts_them_and_keeps_working(recorde
         ("router", ["router", "--listen", ep]),
         ("detect", ["detect", str(recorded / "site.toml"), "--connect", ep]),
     ):
-        f = open(logs / f"{name}.log", "wb")
-        procs.append(
-            subprocess.Popen([PY, "-m", "bridgecam.common.cli", *args], stdout=f, stderr=subprocess.STDOUT, env=ENV)
-        )
-        time.sleep(0.5)
+        with open(logs / f"{name}.log", "wb") as f:
+            procs.append(spawn([PY, "-m", "bridgecam.common.cli", *args], stdout=f, stderr=subprocess.STDOUT, env=ENV))
     events: list[m.Event] = []
     corners: list[int] = []
     lock = threading.Lock()
@@ -305,8 +316,7 @@ def test_detect_service_rejects_bad_frames_counts_them_and_keeps_working(recorde
 
             def loop() -> bool:
                 if state["step"] == 0:
-                    assert pub.wait_matching(30.0)
-                    time.sleep(2.0)
+                    assert svc.wait_for_service("detect") and pub.wait_matching()
                     pub.put(m.frame_batch(imgs[0], 0, 0, "cam0"))
                     pub.put(m.frame_batch(np.zeros((100, 120), np.uint8), 1, 1, "cam0"))  # wrong size
                     raw.put(b"\x00garbage that is not an Arrow stream")  # not a message at all
@@ -314,7 +324,7 @@ def test_detect_service_rejects_bad_frames_counts_them_and_keeps_working(recorde
                 state["step"] += 1
                 with lock:
                     done = 2 in corners and sum(e.kind == "rejected_message" for e in events) >= 2
-                if done or time.monotonic() - state["t"] > 60:
+                if done or time.monotonic() - state["t"] > 180:  # hang guard
                     return False
                 time.sleep(0.05)
                 return True
@@ -323,8 +333,7 @@ def test_detect_service_rejects_bad_frames_counts_them_and_keeps_working(recorde
             raw.undeclare()
     finally:
         for p in procs[::-1]:
-            p.send_signal(signal.SIGTERM)
-            p.wait(timeout=20)
+            terminate(p, 60.0)
     rejected = [e for e in events if e.kind == "rejected_message"]
     assert any("120x100" in e.message for e in rejected), rejected
     assert len(rejected) >= 2

@@ -17,7 +17,7 @@ import pytest
 import zenoh
 
 pytest.register_assert_rewrite("zenoh_fixtures")  # before the import: it is also loaded as a plugin below
-from zenoh_fixtures import RouterProcess, client_config, free_port, subprocess_env
+from zenoh_fixtures import RouterProcess, client_config, subprocess_env
 
 from bridgecam.common import runtime as rt
 from bridgecam.common.runtime import (
@@ -41,7 +41,8 @@ KEYS = Keys("b01", "cam0")
 HERE = Path(__file__).resolve().parent
 
 
-def wait_until(pred: Callable[[], bool], timeout_s: float = 8.0, step_s: float = 0.02) -> bool:
+def wait_until(pred: Callable[[], bool], timeout_s: float = 120.0, step_s: float = 0.02) -> bool:
+    """Poll until ``pred`` holds; the timeout is a hang guard for a loaded machine, not a readiness deadline."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if pred():
@@ -177,10 +178,39 @@ def test_zenoh_config_defaults_and_overrides() -> None:
         zenoh_config({"zenoh_config": "/nonexistent.json5"}, env={})
 
 
-def test_open_fails_with_typed_error_when_no_router() -> None:
-    svc = Service("x", KEYS, client_config(f"tcp/127.0.0.1:{free_port()}"), instance="t0", open_timeout_s=0.3)
-    with pytest.raises(rt.ServiceError, match="cannot open"):
+def test_a_service_started_before_its_router_waits_for_it_and_then_works() -> None:
+    """No start-up deadline (DESIGN.md rule 14): the session opens once the router listens, however late."""
+    router = RouterProcess()
+    opened = threading.Event()
+    svc = Service("x", KEYS, client_config(router.endpoint), instance="t0")
+
+    def open_it() -> None:
         svc.open()
+        opened.set()
+
+    t = threading.Thread(target=open_it, daemon=True)
+    t.start()
+    try:
+        assert not opened.wait(1.5)  # still waiting: nothing listens yet
+        router.start()
+        assert opened.wait(120.0)
+        got: list[int] = []
+        watcher = make("watcher", router.endpoint)
+        watcher.subscribe("displacements", lambda msg: got.append(m.displacements_from_table(msg.batch)[0].seq))
+        pub = svc.publisher("displacements")
+        with running(watcher):
+            assert watcher.wait_for_service("x", 120.0)
+            pub.put(disp_batch(0))
+            assert wait_until(lambda: got == [0])
+    finally:
+        svc.close()
+        router.stop()
+
+
+def test_the_connection_waits_with_zenohs_own_retry() -> None:
+    conf = zenoh_config({"connect": ["tcp/127.0.0.1:1"]}, env={})
+    assert conf.get_json("connect/timeout_ms") == "-1"
+    assert conf.get_json("connect/exit_on_failure") == "false"
 
 
 # ------------------------------------------------------------------------------------------ on the bus

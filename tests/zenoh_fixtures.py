@@ -15,35 +15,49 @@ Nothing here uses multicast scouting, so concurrent test runs on one machine nev
 from __future__ import annotations
 
 import os
-import signal
 import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
 import zenoh
 
+from bridgecam.app.supervisor import spawn, terminate
 from bridgecam.common.net import free_port
 from bridgecam.common.zconfig import zenoh_config
 
 REPO = Path(__file__).resolve().parents[1]
 
 
-def wait_for_port(port: int, timeout_s: float = 10.0, proc: subprocess.Popen[bytes] | None = None) -> None:
-    """Wait until something accepts TCP connections on 127.0.0.1:``port``."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
+def wait_for_port(port: int, proc: subprocess.Popen[bytes] | None = None) -> None:
+    """Wait until something accepts TCP connections on 127.0.0.1:``port`` — as long as it takes, but not
+    after ``proc`` (the process that should listen) has exited. No deadline (DESIGN.md rule 14): a hung start
+    is caught by the test's own pytest timeout."""
+    while True:
         if proc is not None and proc.poll() is not None:
             raise RuntimeError(f"router exited with {proc.returncode} before listening")
         try:
-            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+            with socket.create_connection(("127.0.0.1", port), timeout=0.5):
                 return
         except OSError:
             time.sleep(0.05)
-    raise TimeoutError(f"nothing listens on 127.0.0.1:{port} after {timeout_s} s")
+
+
+def wait_until(pred: Callable[[], bool], timeout_s: float = 120.0, step_s: float = 0.02) -> bool:
+    """Poll ``pred`` until it holds (returns True) or ``timeout_s`` passes (returns its last value).
+
+    The timeout is a hang guard for a test that would otherwise never end, not a readiness deadline: it is
+    generous enough for a fully loaded machine, and tests assert on the condition, never on the time taken.
+    """
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(step_s)
+    return pred()
 
 
 def client_config(endpoint: str, **flags: object) -> zenoh.Config:
@@ -65,8 +79,9 @@ class RouterProcess:
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.proc: subprocess.Popen[bytes] | None = None
 
-    def start(self, timeout_s: float = 10.0) -> RouterProcess:
-        self.proc = subprocess.Popen(
+    def start(self) -> RouterProcess:
+        """Start the router and wait until it listens (no deadline; fails if the process exits)."""
+        self.proc = spawn(
             [
                 sys.executable,
                 "-m",
@@ -80,23 +95,30 @@ class RouterProcess:
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
         )
-        wait_for_port(self.port, timeout_s, self.proc)
+        try:
+            wait_for_port(self.port, self.proc)
+        except BaseException:
+            self.stop()
+            raise
         return self
 
-    def stop(self, timeout_s: float = 5.0) -> int | None:
+    def stop(self, timeout_s: float = 15.0) -> int | None:
         if self.proc is None:
             return None
         proc, self.proc = self.proc, None
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(timeout_s)
+        code = terminate(proc, timeout_s, "router")
         if proc.stderr is not None:
             proc.stderr.close()
-        return proc.returncode
+        return code
+
+    def kill(self) -> None:
+        """SIGKILL the router (a crash)."""
+        if self.proc is not None:
+            proc, self.proc = self.proc, None
+            proc.kill()
+            proc.wait()
+            if proc.stderr is not None:
+                proc.stderr.close()
 
     def restart(self) -> None:
         self.stop()

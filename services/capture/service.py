@@ -29,7 +29,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pace", choices=["realtime", "fast"], default=None, help="override the site's source pace")
     p.add_argument("--thumbnail-hz", type=float, default=1.0, help="thumbnail rate (0: none)")
     p.add_argument("--thumbnail-width", type=int, default=640, help="thumbnail width in px")
-    p.add_argument("--wait-detect-s", type=float, default=30.0, help="wait this long for a detect service to appear")
+    p.add_argument(
+        "--wait-detect-s",
+        type=float,
+        default=None,
+        help="wait at most this long for a detect service to appear (default: as long as it takes)",
+    )
     p.add_argument("--source-id", default=None, help="source id stamped on frames (default the camera id)")
 
 
@@ -58,8 +63,11 @@ def run(args: argparse.Namespace) -> int:
                 requested[r.target_id] = (r.x0, r.y0, r.w, r.h)
 
         svc.subscribe("roi_requests", on_roi_requests)
-        if _wait_for(svc, "detect", args.wait_detect_s):
+        # readiness, not a deadline (DESIGN.md rule 14): detect's liveliness token, then its subscription
+        if svc.wait_for_service("detect", args.wait_detect_s):
             (rois_pub if args.roi else frames_pub).wait_matching(timeout_s=args.wait_detect_s)
+        else:
+            log.warning("no detect service appeared within %s s; publishing anyway", args.wait_detect_s)
 
         state = {"t_next": time.monotonic(), "t_thumb": -1e18, "n": 0}
 
@@ -104,23 +112,3 @@ def run(args: argparse.Namespace) -> int:
         except Exception:
             log.exception("capture failed")
             return EXIT_ERROR
-
-
-def _wait_for(svc: object, service: str, timeout_s: float) -> bool:
-    """Wait until a ``service`` liveliness token of this camera exists (so the first frames are not lost)."""
-    from bridgecam.common.runtime import Service
-
-    assert isinstance(svc, Service)
-    deadline = time.monotonic() + timeout_s
-    key = svc.keys.live(service)
-    while time.monotonic() < deadline and not svc.stopping:
-        try:
-            replies = list(svc.session.liveliness().get(key, timeout=1.0))
-        except Exception as exc:
-            log.debug("liveliness get: %s", exc)
-            replies = []
-        if any(getattr(r, "ok", None) is not None for r in replies):
-            return True
-        time.sleep(0.2)
-    log.warning("no %s service appeared within %.0f s; publishing anyway", service, timeout_s)
-    return False

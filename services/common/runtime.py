@@ -359,15 +359,16 @@ class MessagePublisher:
                 self._svc.stats.published += 1
         return True
 
-    def wait_matching(self, timeout_s: float = 5.0) -> bool:
+    def wait_matching(self, timeout_s: float | None = None) -> bool:
         """Wait until a subscriber matches this key (plain publishers; advanced ones return True at once,
-        their cache serves late joiners). Returns whether one matched."""
+        their cache serves late joiners). ``timeout_s`` None waits as long as it takes (until the service
+        stops). Returns whether one matched."""
         status = getattr(self._pub, "matching_status", None)
         if status is None:
             return True
-        deadline = time.monotonic() + timeout_s
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
         while not self._pub.matching_status.matching:
-            if time.monotonic() > deadline:
+            if (deadline is not None and time.monotonic() > deadline) or self._svc.stopping:
                 return False
             time.sleep(0.01)
         return True
@@ -484,8 +485,6 @@ class Service:
         Circuit breaker: stop after more than this many messages in a row were rejected or failed.
     drain_timeout_s : float
         On stop, at most this long is spent handling what is still queued.
-    open_timeout_s : float
-        How long to retry opening the session (a client whose router is not up yet).
     reject_log_period_s : float
         Rate limit of reject / error logs and events per stream and kind.
     """
@@ -500,7 +499,6 @@ class Service:
         health_period_s: float = 2.0,
         max_consecutive_failures: int = 1000,
         drain_timeout_s: float = 2.0,
-        open_timeout_s: float = 10.0,
         reject_log_period_s: float = 5.0,
     ) -> None:
         self.name = validate_id(name, "service")
@@ -510,7 +508,6 @@ class Service:
         self.health_period_s = health_period_s
         self.max_consecutive_failures = max_consecutive_failures
         self.drain_timeout_s = drain_timeout_s
-        self.open_timeout_s = open_timeout_s
         self.source = f"{self.name}/{self.instance}"
         self.epoch = time.time_ns()
         self.stats = HealthStats(keys.bridge, keys.camera, self.name, self.instance)
@@ -553,19 +550,17 @@ class Service:
         self.close()
 
     def open(self) -> None:
-        """Open the session (retrying up to ``open_timeout_s``), declare the token, health and events."""
-        deadline = time.monotonic() + self.open_timeout_s
-        delay = 0.1
-        while True:
-            try:
-                self._session = zenoh.open(self.conf)
-                break
-            except Exception as exc:
-                if time.monotonic() + delay > deadline or self._stop.is_set():
-                    raise ServiceError(f"{self.source}: cannot open zenoh session: {exc}") from None
-                log.warning("%s: cannot open zenoh session (%s); retrying in %.1f s", self.source, exc, delay)
-                time.sleep(delay)
-                delay = min(2 * delay, 2.0)
+        """Open the session, declare the token, health and events.
+
+        No start-up deadline (DESIGN.md rule 14): a client waits for its router as long as it takes, with
+        Zenoh's own connect retry (``connect/timeout_ms = -1``, ``exit_on_failure = false``, set by
+        :func:`~bridgecam.common.zconfig.zenoh_config`); peers are known to be up from their liveliness tokens
+        (:meth:`wait_for_service`), not from a sleep.
+        """
+        try:
+            self._session = zenoh.open(self.conf)
+        except Exception as exc:
+            raise ServiceError(f"{self.source}: cannot open zenoh session: {exc}") from None
         self._token = self.session.liveliness().declare_token(self.keys.live(self.name, self.instance))
         self._health_pub = self.publisher("health", key=self.keys.health(self.name))
         self._events_pub = self.publisher("events")
@@ -575,6 +570,28 @@ class Service:
             self.session.info.zid(),
             self.keys.live(self.name, self.instance),
         )
+
+    def wait_for_service(self, service: str, timeout_s: float | None = None) -> bool:
+        """Wait until a liveliness token of ``service`` (any instance, this camera) exists — as long as it
+        takes when ``timeout_s`` is None, or until this service is stopped. Returns whether it appeared."""
+        found = threading.Event()
+
+        def on_token(sample: zenoh.Sample) -> None:
+            if sample.kind == zenoh.SampleKind.PUT:
+                found.set()
+
+        sub = self.session.liveliness().declare_subscriber(self.keys.live(service), on_token, history=True)
+        try:
+            deadline = None if timeout_s is None else time.monotonic() + timeout_s
+            while not found.wait(0.05):
+                if self._stop.is_set() or (deadline is not None and time.monotonic() > deadline):
+                    return found.is_set()
+            return True
+        finally:
+            try:
+                sub.undeclare()
+            except Exception as exc:
+                log.debug("undeclare liveliness subscriber: %s", exc)
 
     def close(self) -> None:
         """Undeclare everything and close the session (idempotent)."""

@@ -10,6 +10,10 @@ bridgecam defaults, chosen for services on a shared machine:
 - multicast scouting **off**, so tests and unrelated deployments never discover each other;
 - shared memory **on** (implicit SHM for large messages between co-located processes, DESIGN.md rule 5).
 
+Always (also over a config file; ``--cfg`` can still override): wait for the endpoints to connect as long as it
+takes, with Zenoh's own retry — ``connect/timeout_ms = -1``, ``connect/exit_on_failure = false``, retry period
+capped at :data:`RETRY_MAX_MS` — so no client races its router's start-up (DESIGN.md rule 14).
+
 Environment variables: ``BRIDGECAM_ZENOH_CONFIG`` (file), ``BRIDGECAM_ZENOH_MODE``,
 ``BRIDGECAM_ZENOH_CONNECT`` and ``BRIDGECAM_ZENOH_LISTEN`` (comma-separated endpoints); flags override them.
 """
@@ -33,6 +37,7 @@ ENV_CONFIG = "BRIDGECAM_ZENOH_CONFIG"
 ENV_MODE = "BRIDGECAM_ZENOH_MODE"
 ENV_CONNECT = "BRIDGECAM_ZENOH_CONNECT"
 ENV_LISTEN = "BRIDGECAM_ZENOH_LISTEN"
+RETRY_MAX_MS = 1000  # longest pause between two connection attempts
 
 
 class ZenohConfigError(ValueError):
@@ -148,6 +153,14 @@ def zenoh_config(
         _insert(conf, "connect/endpoints", list(connect), "connect")
     if listen:
         _insert(conf, "listen/endpoints", list(listen), "listen")
+    _insert(conf, "connect/timeout_ms", -1, "connect retry")
+    _insert(conf, "connect/exit_on_failure", False, "connect retry")
+    _insert(
+        conf,
+        "connect/retry",
+        {"period_init_ms": 100, "period_max_ms": RETRY_MAX_MS, "period_increase_factor": 2},
+        "connect retry",
+    )
 
     scouting = _get(args, "multicast_scouting")
     if scouting is None and not path:

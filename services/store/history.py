@@ -12,7 +12,7 @@ from __future__ import annotations
 import datetime as dt
 import logging
 import os
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
 import pyarrow as pa
 import pyarrow.compute as pc
@@ -169,6 +169,82 @@ def query_history(
     table = table.select(wanted)
     meta = schema.metadata or {}
     # keep the message name and version; drop per-file provenance (which source wrote the first file)
+    return table.replace_schema_metadata({k: v for k, v in meta.items() if k in _KEEP_META})
+
+
+def iter_history(
+    root: str | os.PathLike[str],
+    fs: pafs.FileSystem | None,
+    stream: str,
+    bridge: str,
+    camera: str,
+    target_id: str | None = None,
+    t_from_ns: int | None = None,
+    t_to_ns: int | None = None,
+    *,
+    batch_rows: int = 50_000,
+) -> Iterator[pa.RecordBatch]:
+    """The rows of :func:`query_history` (no limit) streamed in bounded memory: one Parquet file at a time.
+
+    Files are visited day by day and, within a day, in the order of their names (the first sequence number or
+    time of their rows, zero-padded); each file's matching rows come sorted by time (then ``seq``), in batches
+    of at most ``batch_rows`` rows. Memory is bounded by one file (a journal segment), not by the answer.
+    Yields nothing when nothing is stored.
+
+    Raises
+    ------
+    StoreQueryError
+        As :func:`query_history`.
+    """
+    if fs is None:
+        fs, root = filesystem_for(root)
+    root = os.fspath(root)
+    pat = pc.match_substring_regex(pa.array([bridge, camera]), ID_REGEX).to_pylist()
+    if not all(pat):
+        raise StoreQueryError(f"invalid bridge/camera id {bridge!r}/{camera!r}")
+    base = join(root, f"stream={stream}", f"bridge={bridge}", f"camera={camera}")
+    for directory in _date_dirs(fs, base, t_from_ns, t_to_ns):
+        for path in _part_files(fs, [directory]):
+            table = query_history_files(fs, base, [path], stream, target_id, t_from_ns, t_to_ns)
+            if table.num_rows:
+                yield from table.combine_chunks().to_batches(max_chunksize=batch_rows)
+
+
+def query_history_files(
+    fs: pafs.FileSystem,
+    base: str,
+    files: Sequence[str],
+    stream: str,
+    target_id: str | None,
+    t_from_ns: int | None,
+    t_to_ns: int | None,
+) -> pa.Table:
+    """Matching rows of the given part files (all stored columns), sorted by time then ``seq``."""
+    factory = ds.FileSystemDatasetFactory(
+        fs,
+        list(files),
+        ds.ParquetFileFormat(),
+        ds.FileSystemFactoryOptions(partition_base_dir=base, partitioning=_PARTITIONING),
+    )
+    dataset = factory.finish(factory.inspect(promote_options="permissive"))
+    schema = dataset.schema
+    time_col = layout_for(stream, schema).time_column
+    expr: ds.Expression | None = None
+    if target_id is not None:
+        if "target_id" not in schema.names:
+            raise StoreQueryError(f"stream {stream!r} has no target_id column")
+        expr = ds.field("target_id") == target_id
+    for op, bound in ((">=", t_from_ns), ("<", t_to_ns)):
+        if bound is None:
+            continue
+        scalar = pa.scalar(int(bound), schema.field(time_col).type)
+        e = ds.field(time_col) >= scalar if op == ">=" else ds.field(time_col) < scalar
+        expr = e if expr is None else expr & e
+    wanted = [n for n in schema.names if n != "date"]
+    table = dataset.to_table(columns=wanted, filter=expr)
+    sort_cols = [c for c in (time_col, "seq") if c in schema.names]
+    table = table.sort_by([(c, "ascending") for c in sort_cols])
+    meta = schema.metadata or {}
     return table.replace_schema_metadata({k: v for k, v in meta.items() if k in _KEEP_META})
 
 

@@ -30,7 +30,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--root", default=None, help="read the files under this store root instead of asking over Zenoh")
     p.add_argument("--format", choices=["table", "csv", "parquet"], default="table")
     p.add_argument("--output", default=None, help="file for csv/parquet (default stdout for csv)")
-    p.add_argument("--timeout-s", type=float, default=10.0)
+    p.add_argument(
+        "--timeout-s",
+        type=float,
+        default=120.0,
+        help="give up when the whole answer has not arrived after this long (a hang guard, not a start-up wait)",
+    )
     add_zenoh_args(p)
 
 
@@ -47,7 +52,15 @@ def fetch_over_zenoh(args: argparse.Namespace) -> pa.Table:
         params.append(f"limit={args.limit}")
     batches = []
     with zenoh.open(zenoh_config(args)) as session:
-        for reply in session.get(f"{keys.query}?{';'.join(params)}", timeout=args.timeout_s):
+        # the store answers in several batches on one key: without NONE zenoh keeps only the latest (rule 13);
+        # the replies come through a bounded FIFO channel, so they are streamed, not buffered by zenoh
+        replies = session.get(
+            f"{keys.query}?{';'.join(params)}",
+            zenoh.handlers.FifoChannel(64),
+            consolidation=zenoh.ConsolidationMode.NONE,
+            timeout=args.timeout_s,
+        )
+        for reply in replies:
             if reply.ok is None:
                 raise RuntimeError(f"store answered with an error: {reply.err.payload.to_string()}")
             try:

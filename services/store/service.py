@@ -13,6 +13,7 @@ import logging
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +25,7 @@ from bridgecam.common.svcargs import EXIT_CONFIG, add_service_arguments, load_si
 from bridgecam.schemas import messages
 from bridgecam.schemas.codec import encode
 from bridgecam.store.fs import filesystem_for
-from bridgecam.store.history import query_history
+from bridgecam.store.history import iter_history, query_history
 from bridgecam.store.journal import Journal, parse_segment_name
 from bridgecam.store.parquet_sink import ParquetSink
 
@@ -101,6 +102,21 @@ class Store:
                 j.close()
 
 
+def logical_source(bridge: str, camera: str, msg: Message) -> str:
+    """The journal / Parquet source key of a message: ``<bridge>/<camera>/<service>`` — the producing
+    *service*, never its instance (DESIGN.md rule 16).
+
+    Record identity is logical: the sink deduplicates a row against the rows of the same source key on its
+    stream key (e.g. seq, capture time, target, unit, method for displacements, see
+    :data:`~bridgecam.store.parquet_sink.STREAM_LAYOUTS`). With the instance out of the key, the rows a
+    restarted producer sends again (a compensate that recomputes what its predecessor already published, an
+    advanced publisher's cache replayed to a restarted store) are dropped as duplicates, whoever sent them,
+    and each record is stored exactly once. Health rows keep their instance in their own key columns.
+    """
+    service = msg.stamp.source.split("/", 1)[0] if msg.stamp is not None and msg.stamp.source else "unknown"
+    return f"{bridge}/{camera}/{service}"
+
+
 def parse_parameters(text: str) -> dict[str, str]:
     out: dict[str, str] = {}
     for part in text.split(";") if text else []:
@@ -111,27 +127,33 @@ def parse_parameters(text: str) -> dict[str, str]:
     return out
 
 
-def history_batches(root: str, fs: Any, bridge: str, camera: str, params: dict[str, str]) -> list[pa.RecordBatch]:
-    """Answer one history query with message batches of the stream's registered schema."""
+def history_batches(root: str, fs: Any, bridge: str, camera: str, params: dict[str, str]) -> Iterator[pa.RecordBatch]:
+    """Answer one history query with message batches of the stream's registered schema (at least one batch).
+
+    Without ``limit`` the answer is streamed file by file (:func:`~bridgecam.store.history.iter_history`),
+    so its size is not bounded by memory; with ``limit`` the earliest ``limit`` rows are read at once.
+    """
     stream = params.get("stream", "displacements")
     if stream not in STREAMS:
         raise ValueError(f"unknown stream {stream!r}; one of {', '.join(STREAMS)}")
-    table = query_history(
-        root,
-        fs,
-        stream,
-        bridge,
-        camera,
-        target_id=params.get("target") or None,
-        t_from_ns=int(params["from"]) if params.get("from") else None,
-        t_to_ns=int(params["to"]) if params.get("to") else None,
-        limit=int(params["limit"]) if params.get("limit") else None,
-    )
+    target = params.get("target") or None
+    t_from = int(params["from"]) if params.get("from") else None
+    t_to = int(params["to"]) if params.get("to") else None
     schema = messages.SCHEMAS[stream]
-    table = table.select([f.name for f in schema]).cast(schema)
-    if table.num_rows == 0:
-        return [pa.RecordBatch.from_pylist([], schema=schema)]
-    return table.combine_chunks().to_batches(max_chunksize=REPLY_ROWS)
+    if params.get("limit"):
+        table = query_history(root, fs, stream, bridge, camera, target, t_from, t_to, limit=int(params["limit"]))
+        source: Iterator[pa.RecordBatch] = iter(table.combine_chunks().to_batches(max_chunksize=REPLY_ROWS))
+    else:
+        source = iter_history(root, fs, stream, bridge, camera, target, t_from, t_to, batch_rows=REPLY_ROWS)
+    sent = False
+    for batch in source:
+        if batch.num_rows == 0:
+            continue
+        table = pa.Table.from_batches([batch]).select([f.name for f in schema]).cast(schema)
+        yield from table.combine_chunks().to_batches(max_chunksize=REPLY_ROWS)
+        sent = True
+    if not sent:
+        yield pa.RecordBatch.from_pylist([], schema=schema)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -164,20 +186,24 @@ def run(args: argparse.Namespace) -> int:
             key = svc.keys.health() if stream == "health" else None
 
             def on_msg(msg: Message, stream: str = stream) -> None:
-                source = msg.stamp.source if msg.stamp is not None else "unknown"
-                store.append(stream, f"{bridge}/{camera}/{source}", msg.batch)
+                store.append(stream, logical_source(bridge, camera, msg), msg.batch)
 
             svc.subscribe(stream, on_msg, key=key)
         svc.every(args.commit_s, store.commit, "commit")
         svc.on_stop(store.close)
-        _serve_history(svc, root, fs, bridge, camera)
+        _serve_history(svc, root, fs, bridge, camera, store)
         code = svc.run()
     log.info("store: %d rows journaled; sink %s", store.rows, store.sink.stats)
     return code
 
 
-def _serve_history(svc: Service, root: str, fs: Any, bridge: str, camera: str) -> None:
-    """History queryable, answered on its own thread (never on a Zenoh thread)."""
+def _serve_history(svc: Service, root: str, fs: Any, bridge: str, camera: str, store: Store | None = None) -> None:
+    """History queryable, answered on its own thread (never on a Zenoh thread).
+
+    Every reply goes on the same key, so a getter must ask for ``ConsolidationMode.NONE`` (DESIGN.md rule 13;
+    ``bridgecam query`` does). Before answering, the journal's tail is committed, so the answer includes every
+    row received so far.
+    """
     q = svc.session.declare_queryable(svc.keys.query, zenoh.handlers.FifoChannel(16))
     qos = QOS["history"]
 
@@ -190,8 +216,11 @@ def _serve_history(svc: Service, root: str, fs: Any, bridge: str, camera: str) -
             t0 = time.monotonic()
             try:
                 params = parse_parameters(str(query.parameters))
-                batches = history_batches(root, fs, bridge, camera, params)
-                for b in batches:
+                if store is not None:
+                    store.commit()  # the uncommitted tail becomes Parquet (idempotent), then it is answered too
+                rows = 0
+                for b in history_batches(root, fs, bridge, camera, params):
+                    rows += b.num_rows
                     query.reply(
                         svc.keys.query,
                         encode(b),
@@ -203,7 +232,7 @@ def _serve_history(svc: Service, root: str, fs: Any, bridge: str, camera: str) -
                 log.info(
                     "history %s: %d rows in %.0f ms",
                     params,
-                    sum(b.num_rows for b in batches),
+                    rows,
                     (time.monotonic() - t0) * 1e3,
                 )
             except Exception as exc:
