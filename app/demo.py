@@ -46,7 +46,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--full-frames", action="store_true", help="send full frames instead of regions of interest")
     p.add_argument("--web", action="store_true", help="serve the rerun web viewer instead of writing an .rrd")
     p.add_argument("--web-port", type=int, default=9090)
-    p.add_argument("--timeout-s", type=float, default=300.0, help="give up waiting for the pipeline after this")
+    p.add_argument(
+        "--timeout-s",
+        type=float,
+        default=None,
+        help="give up waiting for the pipeline after this (default: wait until every frame is in or the source "
+        "finished and nothing more arrives; a busy machine is slow, not broken)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -167,7 +173,10 @@ def _watch(
             if finished and "capture" not in sup.alive() and now - state["stall_since"] > STALL_S:
                 state["completed"] = True
                 return False  # the source is done and nothing more arrives: some frames were lost
-            if now - t0 > args.timeout_s:
+            if sup.failed():
+                print(f"  services failed for good: {', '.join(sup.failed())}", flush=True)
+                return False
+            if args.timeout_s is not None and now - t0 > args.timeout_s:
                 print("  timed out waiting for the pipeline", flush=True)
                 return False
             time.sleep(0.1)

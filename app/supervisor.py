@@ -148,6 +148,7 @@ class Supervisor:
     env: dict[str, str] = field(default_factory=dict)
     _running: dict[str, _Running] = field(default_factory=dict)
     _stopping: bool = False
+    _failed: list[str] = field(default_factory=list)
 
     def _spawn(self, spec: ServiceSpec) -> subprocess.Popen[bytes]:
         env = dict(os.environ)
@@ -191,6 +192,7 @@ class Supervisor:
             if r.restarts >= self.max_restarts:
                 log.error("%s crashed %d times; giving up", name, r.restarts + 1)
                 self.on_event("service_failed", name, f"exit code {code}; {r.restarts} restarts, giving up")
+                self._failed.append(name)
                 del self._running[name]
                 continue
             time.sleep(r.backoff_s)
@@ -198,6 +200,10 @@ class Supervisor:
             log.warning("%s crashed (exit code %d); restarted as pid %d", name, code, proc.pid)
             self.on_event("service_restarted", name, f"crashed with exit code {code}; restarted as pid {proc.pid}")
             self._running[name] = _Running(r.spec, proc, time.monotonic(), r.restarts + 1, min(r.backoff_s * 2, 10.0))
+
+    def failed(self) -> list[str]:
+        """Services that crashed more than ``max_restarts`` times (no longer restarted)."""
+        return list(self._failed)
 
     def alive(self) -> list[str]:
         return [n for n, r in self._running.items() if r.proc.poll() is None]

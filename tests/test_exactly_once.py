@@ -1,0 +1,101 @@
+"""Exactly once across restarts (DESIGN.md rule 16, issue 10): record identity is logical, so the records a
+restarted compensate computes again from its subscription's replayed history are stored once, and nothing the
+restart missed is lost. Real processes: a router, the store and compensate; the test plays detect."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import duckdb
+import numpy as np
+import pytest
+from compensate_scene import SLIDE, observe, pose, site, world_corners
+from zenoh_fixtures import RouterProcess, client_config, subprocess_env, wait_until
+
+from bridgecam.app.supervisor import spawn, terminate
+from bridgecam.common.runtime import Service
+from bridgecam.schemas import messages as m
+from bridgecam.schemas.keys import Keys
+
+pytest_plugins = ["zenoh_fixtures"]
+pytestmark = pytest.mark.timeout(600)
+
+N_FRAMES = 1500  # more than the 1024-message cache of the corners publisher
+KILL_AT = 1100
+METHODS = ("full_pose", "paper")
+
+
+def _start(name: str, *args: str, logs: Path) -> subprocess.Popen[bytes]:
+    with open(logs / f"{name}.log", "ab") as f:
+        return spawn(
+            [sys.executable, "-m", "bridgecam.common.cli", name, *args],
+            stdout=f,
+            stderr=subprocess.STDOUT,
+            env=subprocess_env(),
+        )
+
+
+def _rows(root: Path, stream: str) -> list[tuple]:
+    try:
+        return duckdb.sql(
+            f"select seq, target_id, {'unit_id, method' if stream == 'displacements' else 'NULL, NULL'} "
+            f"from read_parquet('{root}/stream={stream}/**/*.parquet', hive_partitioning=true)"
+        ).fetchall()
+    except duckdb.Error:
+        return []
+
+
+def test_sigkill_of_compensate_past_the_cache_stores_every_record_exactly_once(
+    router: RouterProcess, tmp_path: Path
+) -> None:
+    cfg = site(["A", "B"], ["P1", "P2"], also=["paper"])
+    site_path = tmp_path / "site.toml"
+    site_path.write_text(cfg.to_toml())
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    root = tmp_path / "store"
+    conn = ["--connect", router.endpoint]
+    store = _start("store", str(site_path), *conn, "--root", str(root), "--commit-s", "1", logs=logs)
+    comp = _start("compensate", str(site_path), *conn, logs=logs)
+    corners_w = world_corners(SLIDE)
+    R, t = pose()
+    rng = np.random.default_rng(3)
+    keys = Keys(cfg.bridge, cfg.camera.id)
+    try:
+        with Service("detect", keys, client_config(router.endpoint), instance="test") as det:
+            pub = det.publisher("corners")
+            assert det.wait_for_service("compensate") and det.wait_for_service("store")
+            for seq in range(N_FRAMES):
+                moves = {"P1": (0.002 * np.sin(seq / 50), 0.001 * np.cos(seq / 70), 0.0)}
+                obs = observe(corners_w, R, t, seq=seq, moves_m=moves, noise_px=0.01, rng=rng)
+                assert pub.put(m.corners_table(obs, cfg.bridge, cfg.camera.id))
+                if seq == KILL_AT:
+                    os.kill(comp.pid, signal.SIGKILL)  # a crash while records are in flight
+                    comp.wait()
+                    comp = _start("compensate", str(site_path), *conn, logs=logs)
+                if KILL_AT < seq < KILL_AT + 50:
+                    time.sleep(0.005)  # 50 frames published while compensate is down or starting
+                if seq == KILL_AT + 50:
+                    assert det.wait_for_service("compensate")  # the restarted one (the old token is gone)
+            n_expected = N_FRAMES * 4 * len(METHODS)
+            assert wait_until(lambda: len(set(_rows(root, "displacements"))) >= n_expected, 300.0), len(
+                set(_rows(root, "displacements"))
+            )
+    finally:
+        terminate(comp, 60.0, "compensate")
+        assert terminate(store, 60.0, "store") == 0, (logs / "store.log").read_text()[-3000:]
+    rows = _rows(root, "displacements")
+    keyset = set(rows)
+    assert len(rows) == len(keyset) == N_FRAMES * 4 * len(METHODS)  # zero duplicates
+    assert {r[0] for r in rows} == set(range(N_FRAMES))  # zero gaps
+    corners = _rows(root, "corners")
+    assert len(corners) == len(set(corners)) == N_FRAMES * 4
+    ev = duckdb.sql(
+        f"select kind from read_parquet('{root}/stream=events/**/*.parquet', hive_partitioning=true)"
+    ).fetchall()
+    assert ev  # compensate's events were stored too
