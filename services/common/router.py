@@ -22,7 +22,7 @@ from bridgecam.common.zconfig import add_zenoh_args, zenoh_config
 
 log = logging.getLogger(__name__)
 
-DEFAULT_LISTEN = "tcp/[::]:7447"
+DEFAULT_LISTEN = "tcp/127.0.0.1:7447"  # loopback unless told otherwise (issue 10)
 
 
 def run_router(
@@ -40,7 +40,7 @@ def run_router(
 
     Parameters
     ----------
-    listen : endpoints to listen on (default ``tcp/[::]:7447`` unless the config file sets them).
+    listen : endpoints to listen on (default ``tcp/127.0.0.1:7447``, loopback, unless the config file sets them).
     connect : other routers to join (a multi-site tree).
     config : zenoh JSON5 file (TLS, ACL, downsampling ... see ``deploy/``).
     cfg : extra ``KEY:VALUE`` overrides.
