@@ -28,6 +28,7 @@ PROVIDER: dict[str, str] = {
     "query": "services/store",
     "view": "services/view",
     "router": "services/common",
+    "acl": "services/common",
     "sim": "sim",
     "demo": "app",
     "run": "app",

@@ -1,0 +1,118 @@
+"""``bridgecam acl``: the ACL for N bridges generated from an inventory gives each role least privilege per
+stream and direction (issue 10) — checked on a real TLS router with the generated rules."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import zenoh
+from tls_fixtures import make_pki, router_conf
+from zenoh_fixtures import wait_until
+
+from bridgecam.common.acl import InventoryError, access_control, parse_inventory
+from bridgecam.common.net import free_port
+
+pytestmark = pytest.mark.timeout(300)
+
+TLS_ACL = Path(__file__).resolve().parent.parent / "deploy" / "router" / "router-tls-acl.json5"
+INVENTORY = """
+[central]
+cert_common_names = ["bridgecam-central"]
+
+[[bridges]]
+id = "b01"
+
+[[bridges]]
+id = "b02"
+
+[[viewers]]
+id = "ops"
+cert_common_names = ["view-ops"]
+"""
+
+
+def _client(endpoint: str, tls_dir: Path, cert: str) -> zenoh.Session:
+    conf = zenoh.Config()
+    for key, value in {
+        "mode": "client",
+        "connect/endpoints": [endpoint],
+        "connect/timeout_ms": 10000,
+        "connect/exit_on_failure": True,
+        "scouting/multicast/enabled": False,
+        "transport/link/tls/root_ca_certificate": str(tls_dir / "ca.pem"),
+        "transport/link/tls/enable_mtls": True,
+        "transport/link/tls/connect_private_key": str(tls_dir / f"{cert}.key"),
+        "transport/link/tls/connect_certificate": str(tls_dir / f"{cert}.pem"),
+    }.items():
+        conf.insert_json5(key, json.dumps(value))
+    return zenoh.open(conf)
+
+
+def test_the_command_writes_a_valid_access_control_for_every_bridge(tmp_path: Path) -> None:
+    inv = tmp_path / "network.toml"
+    inv.write_text(INVENTORY)
+    p = subprocess.run(
+        [sys.executable, "-m", "bridgecam.common.cli", "acl", str(inv)], capture_output=True, text=True, timeout=60
+    )
+    assert p.returncode == 0, p.stderr
+    acl = json.loads(p.stdout)
+    assert acl["default_permission"] == "deny"
+    assert {s["id"] for s in acl["subjects"]} == {"pier-b01", "pier-b02", "central", "viewer-ops"}
+    conf = zenoh.Config.from_file(str(TLS_ACL))
+    conf.insert_json5("access_control", p.stdout)  # the router accepts it
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[[bridges]]\nid = "no spaces allowed"\n')
+    p = subprocess.run([sys.executable, "-m", "bridgecam.common.cli", "acl", str(bad)], capture_output=True, text=True)
+    assert p.returncode == 2 and "bridges[0]" in p.stderr
+
+
+def test_an_inventory_without_bridges_or_with_an_unknown_viewer_bridge_is_refused() -> None:
+    with pytest.raises(InventoryError, match="no"):
+        parse_inventory({})
+    with pytest.raises(InventoryError, match="unknown bridge"):
+        parse_inventory(
+            {"bridges": [{"id": "b01"}], "viewers": [{"id": "v", "cert_common_names": ["x"], "bridges": ["b9"]}]}
+        )
+
+
+def test_each_role_may_do_only_what_it_needs(tmp_path: Path) -> None:
+    import tomllib
+
+    tls = make_pki(tmp_path / "pki")
+    conf = router_conf(TLS_ACL, tls, [f"tls/127.0.0.1:{free_port()}"])
+    conf.insert_json5("access_control", json.dumps(access_control(parse_inventory(tomllib.loads(INVENTORY)))))
+    ep = json.loads(conf.get_json("listen/endpoints"))[0]
+    seen: list[str] = []
+    seen_by_view: list[str] = []
+    with (
+        zenoh.open(conf),
+        _client(ep, tls, "bridgecam-central") as central,
+        _client(ep, tls, "bridge-b01") as pier,
+        _client(ep, tls, "view-ops") as view,
+        central.declare_subscriber("bridgecam/**", lambda s: seen.append(str(s.key_expr))),
+        view.declare_subscriber("bridgecam/b01/**", lambda s: seen_by_view.append(str(s.key_expr))),
+    ):
+        forged = [
+            (pier, "bridgecam/b01/cam0/displacements"),  # a pier may not put what compute produces
+            (pier, "bridgecam/b01/cam0/corners"),
+            (pier, "bridgecam/b02/cam0/rois"),  # nor another bridge's streams
+            (view, "bridgecam/b01/cam0/events"),  # the viewer is read-only
+        ]
+        for session, key in forged:
+            session.put(key, b"forged")
+        # what a pier produces flows to central and to the viewer
+        assert wait_until(lambda: pier.put("bridgecam/b01/cam0/rois", b"r") or "bridgecam/b01/cam0/rois" in seen)
+        assert wait_until(lambda: "bridgecam/b01/cam0/rois" in seen_by_view)
+        assert not {k for _, k in forged} & set(seen)
+        # a pier may not serve the history queryable; central may
+        with pier.declare_queryable("bridgecam/b01/cam0/history", lambda q: q.reply(q.key_expr, b"fake")):
+            replies = [r for r in central.get("bridgecam/b01/cam0/history", timeout=2.0) if r.ok is not None]
+        assert replies == []
+        # a pier receives what compute asks of it (roi_requests)
+        at_pier: list[str] = []
+        with pier.declare_subscriber("bridgecam/b01/cam0/roi_requests", lambda s: at_pier.append(str(s.key_expr))):
+            assert wait_until(lambda: central.put("bridgecam/b01/cam0/roi_requests", b"q") or bool(at_pier), 60.0)
