@@ -123,6 +123,14 @@ QOS: dict[str, StreamQos] = {
 """QoS of every stream. Invariant (tested): one congestion control per priority."""
 
 
+def best_effort(stream: str) -> StreamQos:
+    """Receive policy of a best-effort observer (the view): a ring inbox that drops its oldest message (counted)
+    instead of blocking the receive thread, so a slow observer never pushes back into Zenoh and the router,
+    and never stalls the other consumers of the stream (issue 10)."""
+    q = QOS[stream]
+    return replace(q, inbox="ring", capacity=max(q.capacity, 64))
+
+
 def zenoh_encoding(schema_name: str) -> zenoh.Encoding:
     """``application/vnd.apache.arrow.stream;<schema>;v=<version>`` for a publisher of ``schema_name``."""
     return zenoh.Encoding(ENCODING).with_schema(f"{schema_name};v={messages.SCHEMA_VERSION}")

@@ -59,7 +59,10 @@ class Store:
         self.fsync = fsync
         self.journals: dict[tuple[str, str], Journal] = {}
         self.rows = 0
-        self.lock = threading.Lock()
+        self.lock = threading.Lock()  # the journals (append, seal): held briefly
+        self.commit_lock = threading.Lock()  # one committer at a time (the commit thread, a history query)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
 
     def recover(self) -> None:
         """Seal segments a crashed run left open, then commit every sealed segment (nothing accepted is lost)."""
@@ -88,15 +91,38 @@ class Store:
             self.rows += batch.num_rows
 
     def commit(self) -> None:
-        with self.lock:
-            for j in self.journals.values():
-                j.sync_if_due()
-                if j.open_segment is not None:
-                    j.seal()
-                self.sink.commit_sealed(j)
+        """Seal the open segments (briefly holding the journal lock), then commit the sealed ones to Parquet
+        without it: a slow Parquet or S3 write never stops journaling (issue 10)."""
+        with self.commit_lock:
+            with self.lock:
+                segments = []
+                for j in self.journals.values():
+                    j.sync_if_due()
+                    if j.open_segment is not None:
+                        j.seal()
+                    segments.extend(j.sealed_segments())
+            for seg in segments:
+                if seg.exists():
+                    self.sink.commit_segment(seg)
+
+    def start_committing(self, period_s: float) -> None:
+        """Commit every ``period_s`` on a thread of its own (off the service's worker, which journals)."""
+
+        def loop() -> None:
+            while not self._stop.wait(period_s):
+                try:
+                    self.commit()
+                except Exception:
+                    log.exception("store: commit failed; the segments stay in the journal and are retried")
+
+        self._thread = threading.Thread(target=loop, name="commit", daemon=True)
+        self._thread.start()
 
     def close(self) -> None:
-        with self.lock:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+        with self.commit_lock, self.lock:
             for j in self.journals.values():
                 self.sink.flush(j)
                 j.close()
@@ -189,7 +215,7 @@ def run(args: argparse.Namespace) -> int:
                 store.append(stream, logical_source(bridge, camera, msg), msg.batch)
 
             svc.subscribe(stream, on_msg, key=key)
-        svc.every(args.commit_s, store.commit, "commit")
+        store.start_committing(args.commit_s)
         svc.on_stop(store.close)
         _serve_history(svc, root, fs, bridge, camera, store)
         code = svc.run()

@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import logging
 
-from bridgecam.common.runtime import Message
+from bridgecam.common.runtime import Message, best_effort
 from bridgecam.common.svcargs import EXIT_CONFIG, add_service_arguments, load_site_or_exit, make_service
 from bridgecam.schemas import messages
 from bridgecam.schemas.types import TargetStatus
@@ -78,10 +78,10 @@ def run(args: argparse.Namespace) -> int:
             for e in messages.events_from_table(msg.batch):
                 rec.log_event(e.t_ns, e.kind, e.severity, e.subject, e.message, seq=e.seq if e.seq >= 0 else None)
 
-        svc.subscribe("thumbnails", on_thumb)
-        svc.subscribe("corners", on_corners)
-        svc.subscribe("displacements", on_disp)
-        svc.subscribe("motion", on_motion)
-        svc.subscribe("events", on_event)
+        svc.subscribe("thumbnails", on_thumb, qos=best_effort("thumbnails"))
+        svc.subscribe("corners", on_corners, qos=best_effort("corners"))
+        svc.subscribe("displacements", on_disp, qos=best_effort("displacements"))
+        svc.subscribe("motion", on_motion, qos=best_effort("motion"))
+        svc.subscribe("events", on_event, qos=best_effort("events"))
         svc.on_stop(rec.close)
         return svc.run()
