@@ -1,0 +1,510 @@
+"""The service loop: session, liveliness, subscriptions with receive threads, one worker for handlers and
+timers, events, health, circuit breaker, clean shutdown (see :mod:`bridgecam.common.runtime`)."""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from types import FrameType, TracebackType
+from typing import Any, Self
+
+import zenoh
+import zenoh.ext as zext
+
+from bridgecam.common.health import HealthStats
+from bridgecam.common.inbox import Handler, Message, _Inbox, _Item, _Subscription, _Timer
+from bridgecam.common.logutil import RateLimiter, default_instance
+from bridgecam.common.publisher import MessagePublisher, ServiceError
+from bridgecam.common.qos import QOS, StreamQos
+from bridgecam.common.stamps import SeqResult, SeqTracker, Stamp
+from bridgecam.schemas import messages
+from bridgecam.schemas.codec import MessageError, decode
+from bridgecam.schemas.keys import STREAM_SCHEMA, Keys, validate_id
+
+log = logging.getLogger(__name__)
+
+EXIT_OK = 0
+EXIT_ERROR = 1
+EXIT_CIRCUIT_OPEN = 3
+
+
+# --------------------------------------------------------------------------------------------- Service
+
+
+class Service:
+    """One service process: a Zenoh session plus the worker that runs its handlers.
+
+    Parameters
+    ----------
+    name : str
+        Service name (``capture``, ``detect``, ...): a valid id.
+    keys : Keys
+        Bridge and camera key space.
+    conf : zenoh.Config
+        From :func:`bridgecam.common.zconfig.zenoh_config`.
+    instance : str, optional
+        Instance id (default ``<host>-<pid>``).
+    health_period_s : float
+        Period of health records (default 2 s).
+    max_consecutive_failures : int
+        Circuit breaker: stop after more than this many messages in a row were rejected or failed.
+    drain_timeout_s : float
+        On stop, at most this long is spent handling what is still queued.
+    reject_log_period_s : float
+        Rate limit of reject / error logs and events per stream and kind.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        keys: Keys,
+        conf: zenoh.Config,
+        *,
+        instance: str | None = None,
+        health_period_s: float = 2.0,
+        max_consecutive_failures: int = 1000,
+        drain_timeout_s: float = 2.0,
+        reject_log_period_s: float = 5.0,
+    ) -> None:
+        self.name = validate_id(name, "service")
+        self.instance = validate_id(instance or default_instance(), "instance")
+        self.keys = keys
+        self.conf = conf
+        self.health_period_s = health_period_s
+        self.max_consecutive_failures = max_consecutive_failures
+        self.drain_timeout_s = drain_timeout_s
+        self.source = f"{self.name}/{self.instance}"
+        self.epoch = time.time_ns()
+        self.stats = HealthStats(keys.bridge, keys.camera, self.name, self.instance)
+        self.tracker = SeqTracker()
+        self.exit_code = EXIT_OK
+        self.stop_reason = ""
+        self._stop = threading.Event()
+        self._cv = threading.Condition()
+        self._subs: list[_Subscription] = []
+        self._pubs: list[MessagePublisher] = []
+        self._timers: list[_Timer] = []
+        self._stop_hooks: list[Callable[[], None]] = []
+        self._limiter = RateLimiter(reject_log_period_s)
+        self._pending_events: deque[messages.Event] = deque(maxlen=1000)
+        self._session: zenoh.Session | None = None
+        self._token: Any = None
+        self._health_pub: MessagePublisher | None = None
+        self._events_pub: MessagePublisher | None = None
+        self._health_thread: threading.Thread | None = None
+        self._rr = 0  # round-robin start index over inboxes
+        self._closed = False
+
+    # ------------------------------------------------------------------------------------------ lifecycle
+
+    @property
+    def session(self) -> zenoh.Session:
+        if self._session is None:
+            raise ServiceError("the session is not open: use 'with Service(...) as svc'")
+        return self._session
+
+    @property
+    def stopping(self) -> bool:
+        return self._stop.is_set()
+
+    def __enter__(self) -> Self:
+        self.open()
+        return self
+
+    def __exit__(self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None) -> None:
+        self.close()
+
+    def open(self) -> None:
+        """Open the session, declare the token, health and events.
+
+        No start-up deadline (DESIGN.md rule 14): a client waits for its router as long as it takes, with
+        Zenoh's own connect retry (``connect/timeout_ms = -1``, ``exit_on_failure = false``, set by
+        :func:`~bridgecam.common.zconfig.zenoh_config`); peers are known to be up from their liveliness tokens
+        (:meth:`wait_for_service`), not from a sleep.
+        """
+        try:
+            self._session = zenoh.open(self.conf)
+        except Exception as exc:
+            raise ServiceError(f"{self.source}: cannot open zenoh session: {exc}") from None
+        self._token = self.session.liveliness().declare_token(self.keys.live(self.name, self.instance))
+        self._health_pub = self.publisher("health", key=self.keys.health(self.name))
+        self._events_pub = self.publisher("events")
+        log.info(
+            "%s: session %s open, token %s",
+            self.source,
+            self.session.info.zid(),
+            self.keys.live(self.name, self.instance),
+        )
+
+    def wait_for_service(self, service: str, timeout_s: float | None = None) -> bool:
+        """Wait until a liveliness token of ``service`` (any instance, this camera) exists — as long as it
+        takes when ``timeout_s`` is None, or until this service is stopped. Returns whether it appeared."""
+        found = threading.Event()
+
+        def on_token(sample: zenoh.Sample) -> None:
+            if sample.kind == zenoh.SampleKind.PUT:
+                found.set()
+
+        sub = self.session.liveliness().declare_subscriber(self.keys.live(service), on_token, history=True)
+        try:
+            deadline = None if timeout_s is None else time.monotonic() + timeout_s
+            while not found.wait(0.05):
+                if self._stop.is_set() or (deadline is not None and time.monotonic() > deadline):
+                    return found.is_set()
+            return True
+        finally:
+            try:
+                sub.undeclare()
+            except Exception as exc:
+                log.debug("undeclare liveliness subscriber: %s", exc)
+
+    def close(self) -> None:
+        """Undeclare everything and close the session (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        self._stop.set()
+        with self._cv:
+            self._cv.notify_all()
+        if self._health_thread is not None:
+            self._health_thread.join(timeout=self.health_period_s + 1.0)
+        for pub in self._pubs:
+            pub.undeclare()
+        if self._token is not None:
+            try:
+                self._token.undeclare()
+            except Exception as exc:
+                log.debug("undeclare token: %s", exc)
+        if self._session is not None:
+            # ends the blocking recv() of the receive threads ("channel is empty and closed")
+            self._session.close()
+        for sub in self._subs:
+            if sub.thread is not None:
+                sub.thread.join(timeout=2.0)
+        log.info("%s: closed (%s)", self.source, self.stop_reason or "done")
+
+    def stop(self, code: int = EXIT_OK, reason: str = "") -> None:
+        """Ask the worker to stop; the first non-zero ``code`` wins. Safe from any thread and signal handlers."""
+        if code and not self.exit_code:
+            self.exit_code = code
+        if reason and not self.stop_reason:
+            self.stop_reason = reason
+        self._stop.set()
+
+    # --------------------------------------------------------------------------------------------- wiring
+
+    def publisher(self, stream: str, *, key: str | None = None, qos: StreamQos | None = None) -> MessagePublisher:
+        """Declare a publisher of ``stream`` (a key of :data:`QOS`) on ``key`` (default: this camera's)."""
+        if stream not in STREAM_SCHEMA:
+            raise ServiceError(f"unknown stream {stream!r}; one of {sorted(STREAM_SCHEMA)}")
+        q = qos or QOS[stream]
+        k = key or (self.keys.health(self.name) if stream == "health" else self.keys.stream(stream))
+        pub = MessagePublisher(self, k, stream, STREAM_SCHEMA[stream], q, self.source, self.epoch)
+        self._pubs.append(pub)
+        return pub
+
+    def subscribe(
+        self,
+        stream: str,
+        handler: Handler,
+        *,
+        key: str | None = None,
+        qos: StreamQos | None = None,
+        expected: str | set[str] | None = None,
+        history: bool = True,
+    ) -> None:
+        """Subscribe ``handler`` to ``stream`` (on ``key``, default this camera's; wildcards allowed).
+
+        ``expected`` are the schema names accepted (default the stream's schema; ``"*"`` any registered
+        one, e.g. for a store subscribed to ``bridgecam/b/c/**``). ``history`` asks the publishers' caches
+        of advanced streams for what they still hold when this subscriber starts (late joiner).
+        """
+        if stream not in STREAM_SCHEMA:
+            raise ServiceError(f"unknown stream {stream!r}; one of {sorted(STREAM_SCHEMA)}")
+        q = qos or QOS[stream]
+        k = key or self.keys.stream(stream)
+        if expected == "*":
+            exp: frozenset[str] | None = None
+        elif expected is None:
+            exp = frozenset({STREAM_SCHEMA[stream]})
+        else:
+            exp = frozenset({expected} if isinstance(expected, str) else expected)
+        sub = _Subscription(
+            k, stream, handler, exp, q, _Inbox(q.inbox, q.capacity, self._cv), self.stats.stream(stream)
+        )
+        # zenoh-side FIFO, drained at once by the receive thread; small so frames cannot pile up there
+        channel: Any = zenoh.handlers.FifoChannel(max(2, min(q.capacity, 256)))
+        if q.advanced:
+            sub.zsub = zext.declare_advanced_subscriber(
+                self.session,
+                k,
+                channel,
+                history=zext.HistoryConfig(detect_late_publishers=True, max_samples=q.cache_samples)
+                if history
+                else None,
+                recovery=zext.RecoveryConfig(periodic_queries=None, heartbeat=True),
+                subscriber_detection=True,
+            )
+        else:
+            sub.zsub = self.session.declare_subscriber(k, channel)
+        sub.thread = threading.Thread(target=self._receive, args=(sub,), name=f"rx-{stream}", daemon=True)
+        self._subs.append(sub)
+        sub.thread.start()
+
+    def every(self, period_s: float, fn: Callable[[], None], name: str = "") -> None:
+        """Run ``fn`` on the worker thread every ``period_s`` (first run after one period)."""
+        if period_s <= 0:
+            raise ValueError("timer period must be positive")
+        self._timers.append(_Timer(period_s, fn, name or getattr(fn, "__name__", "timer"), time.monotonic() + period_s))
+
+    def on_stop(self, fn: Callable[[], None]) -> None:
+        """Run ``fn`` on the worker thread at shutdown, after the inboxes are drained (e.g. flush a journal)."""
+        self._stop_hooks.append(fn)
+
+    def event(self, kind: str, subject: str, message: str, severity: str = "info", seq: int = -1) -> None:
+        """Publish one ``events`` record (from the worker thread; other threads queue it)."""
+        ev = messages.Event(kind, subject, message, severity, seq, time.time_ns())
+        if threading.current_thread() is self._worker_thread:
+            self._publish_events([ev])
+        else:
+            self._pending_events.append(ev)
+
+    # -------------------------------------------------------------------------------------------- running
+
+    _worker_thread: threading.Thread | None = None
+
+    def run(self, loop: Callable[[], bool | None] | None = None) -> int:
+        """Run the worker on this thread until stopped; returns the exit code.
+
+        ``loop`` (optional, e.g. capture's read-and-publish) is called repeatedly between messages; it
+        returning False stops the service normally (end of the source). SIGINT/SIGTERM stop it when
+        ``run`` is called on the main thread.
+        """
+        self._worker_thread = threading.current_thread()
+        restore = self._install_signals()
+        self._health_thread = threading.Thread(target=self._health_loop, name="health", daemon=True)
+        self._health_thread.start()
+        try:
+            while not self._stop.is_set():
+                handled = self._handle_pending(limit=64)
+                self._run_timers()
+                self._flush_pending_events()
+                if loop is not None:
+                    try:
+                        if loop() is False:
+                            self.stop(EXIT_OK, "source finished")
+                    except Exception:
+                        log.exception("%s: producer loop failed", self.source)
+                        self.stop(EXIT_ERROR, "producer loop failed")
+                elif not handled:
+                    self._wait(self._next_timer_in())
+            self._shutdown()
+        finally:
+            restore()
+        return self.exit_code
+
+    def _install_signals(self) -> Callable[[], None]:
+        if threading.current_thread() is not threading.main_thread():
+            return lambda: None
+
+        def on_signal(signum: int, frame: FrameType | None) -> None:
+            self.stop(EXIT_OK, f"signal {signal.Signals(signum).name}")
+
+        old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+
+        def restore() -> None:
+            for s, h in old.items():
+                signal.signal(s, h)
+
+        return restore
+
+    def _shutdown(self) -> None:
+        log.info("%s: stopping (%s)", self.source, self.stop_reason or "stop requested")
+        deadline = time.monotonic() + self.drain_timeout_s
+        while time.monotonic() < deadline and self._handle_pending(limit=64, draining=True):
+            pass
+        for hook in self._stop_hooks:
+            try:
+                hook()
+            except Exception:
+                log.exception("%s: stop hook %s failed", self.source, getattr(hook, "__name__", hook))
+                if not self.exit_code:
+                    self.exit_code = EXIT_ERROR
+        self._flush_pending_events()
+        self._publish_health()
+
+    def _wait(self, timeout_s: float) -> None:
+        with self._cv:
+            if not any(len(s.inbox) for s in self._subs) and not self._stop.is_set():
+                self._cv.wait(timeout=max(0.0, min(timeout_s, 0.1)))
+
+    def _next_timer_in(self) -> float:
+        if not self._timers:
+            return 0.1
+        return max(0.0, min(t.due for t in self._timers) - time.monotonic())
+
+    def _run_timers(self) -> None:
+        now = time.monotonic()
+        for t in self._timers:
+            if now >= t.due:
+                t.due = max(t.due + t.period_s, now)
+                try:
+                    t.fn()
+                except Exception:
+                    log.exception("%s: timer %s failed", self.source, t.name)
+
+    def _handle_pending(self, limit: int, draining: bool = False) -> int:
+        """Handle up to ``limit`` queued messages, round-robin over the inboxes; returns how many."""
+        done = 0
+        while done < limit and (draining or not self._stop.is_set()):
+            item = None
+            with self._cv:
+                n = len(self._subs)
+                for i in range(n):
+                    sub = self._subs[(self._rr + i) % n]
+                    item = sub.inbox.pop()
+                    if item is not None:
+                        self._rr = (self._rr + i + 1) % n
+                        self._cv.notify_all()  # room for a waiting fifo producer
+                        break
+            if item is None:
+                break
+            self._handle(item)
+            done += 1
+        return done
+
+    def _handle(self, item: _Item) -> None:
+        sub = item.sub
+        try:
+            dec = decode(item.payload, expected=sub.expected)
+            msg = Message(item.key, sub.stream, dec.name, dec.batch, item.stamp, item.t_received_ns, item.payload)
+            sub.handler(msg)
+        except MessageError as exc:
+            self._failed(sub, item, "rejected", exc.kind, str(exc), exc_info=False)
+            return
+        except Exception as exc:
+            self._failed(sub, item, "errors", "handler_error", f"{type(exc).__name__}: {exc}", exc_info=True)
+            return
+        with self.stats.lock:
+            sub.counters.handled += 1
+            self.stats.consecutive_failures = 0
+        if item.stamp is not None:
+            self.stats.latency.add((time.time_ns() - item.stamp.t_pub_ns) / 1e6)
+
+    def _failed(self, sub: _Subscription, item: _Item, counter: str, kind: str, reason: str, exc_info: bool) -> None:
+        with self.stats.lock:
+            setattr(sub.counters, counter, getattr(sub.counters, counter) + 1)
+            self.stats.consecutive_failures += 1
+            consecutive = self.stats.consecutive_failures
+        event_kind = "rejected_message" if counter == "rejected" else "handler_error"
+        allowed, suppressed = self._limiter.allow((sub.stream, kind))
+        if allowed:
+            more = f" (+{suppressed} more since last report)" if suppressed else ""
+            src = item.stamp.source if item.stamp else "unknown source"
+            log.warning(
+                "%s: %s on %s from %s: %s%s", self.source, event_kind, item.key, src, reason, more, exc_info=exc_info
+            )
+            self.event(event_kind, item.key, f"{reason}{more}"[:1000], severity="warning")
+        if consecutive > self.max_consecutive_failures:
+            msg = f"{consecutive} consecutive messages failed; last: {reason}"
+            log.error("%s: circuit breaker open: %s", self.source, msg)
+            self.event("circuit_open", self.source, msg[:1000], severity="error")
+            self.stop(EXIT_CIRCUIT_OPEN, "circuit breaker open")
+
+    # -------------------------------------------------------------------------------------------- receive
+
+    def _receive(self, sub: _Subscription) -> None:
+        """Receive thread: zenoh FifoChannel -> sequence tracking -> bounded inbox."""
+        while True:
+            try:
+                sample = sub.zsub.recv()
+            except Exception:
+                return
+            try:
+                self._on_sample(sub, sample)
+            except Exception:
+                log.exception("%s: receive on %s failed", self.source, sub.key)
+
+    def _on_sample(self, sub: _Subscription, sample: zenoh.Sample) -> None:
+        t_recv = time.time_ns()
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        att = sample.attachment
+        stamp = Stamp.from_bytes(att.to_bytes() if att is not None else None)
+        key = str(sample.key_expr)
+        c = sub.counters
+        with self.stats.lock:
+            c.received += 1
+        if stamp is not None:
+            obs = self.tracker.observe(stamp.source, key, stamp.seq, stamp.epoch)
+            if obs.result is SeqResult.GAP:
+                with self.stats.lock:
+                    c.gaps += obs.missing
+                    c.gap_events += 1
+                allowed, suppressed = self._limiter.allow((sub.stream, "gap"))
+                if allowed:
+                    more = f" (+{suppressed} more gaps since last report)" if suppressed else ""
+                    text = f"{obs.missing} message(s) from {stamp.source} missing before seq {stamp.seq}{more}"
+                    log.warning("%s: gap on %s: %s", self.source, key, text)
+                    self.event("sequence_gap", key, text, severity="warning")
+            elif obs.result is SeqResult.LATE:
+                with self.stats.lock:
+                    c.gaps -= 1
+            elif obs.result is SeqResult.DUPLICATE:
+                with self.stats.lock:
+                    c.duplicates += 1
+                return
+            elif obs.result is SeqResult.RESET:
+                with self.stats.lock:
+                    c.resets += 1
+                log.info("%s: %s restarted publishing on %s", self.source, stamp.source, key)
+        item = _Item(sub, key, sample.payload.to_bytes(), stamp, t_recv)
+        if sub.inbox.put(item, self._stop):
+            with self.stats.lock:
+                c.queue_dropped += 1
+
+    # ------------------------------------------------------------------------------------ events / health
+
+    def _publish_events(self, events: list[messages.Event]) -> None:
+        if self._events_pub is None or not events:
+            return
+        try:
+            self._events_pub.put(messages.events_table(events, self.keys.bridge, self.keys.camera, self.name))
+        except Exception:
+            log.exception("%s: cannot publish events", self.source)
+
+    def _flush_pending_events(self) -> None:
+        events: list[messages.Event] = []
+        while self._pending_events:
+            events.append(self._pending_events.popleft())
+        self._publish_events(events)
+
+    def _publish_failed(self, pub: MessagePublisher, exc: Exception) -> None:
+        with self.stats.lock:
+            self.stats.publish_errors += 1
+        allowed, suppressed = self._limiter.allow(("publish", pub.key))
+        if allowed:
+            log.warning("%s: publish on %s failed: %s (+%d suppressed)", self.source, pub.key, exc, suppressed)
+
+    def queue_depth(self) -> int:
+        with self._cv:
+            return sum(len(s.inbox) for s in self._subs)
+
+    def health_row(self) -> dict[str, Any]:
+        return self.stats.row(self.queue_depth(), extra={"stopping": self._stop.is_set()})
+
+    def _publish_health(self) -> None:
+        if self._health_pub is None:
+            return
+        try:
+            self._health_pub.put(messages.health_batch(self.health_row()))
+        except Exception:
+            log.exception("%s: cannot publish health", self.source)
+
+    def _health_loop(self) -> None:
+        while not self._stop.wait(self.health_period_s):
+            self._publish_health()
