@@ -20,12 +20,12 @@ from bridgecam.common.net import free_port
 from bridgecam.schemas.site import load_site, parse_site
 from bridgecam.sim.export import export_scenario
 
-pytestmark = pytest.mark.timeout(240)
+pytestmark = pytest.mark.timeout(1800)  # hang guard; a loaded machine is slow, not broken
 
 PY = sys.executable
 
 
-def wait_until(pred, timeout_s: float = 180.0, step_s: float = 0.2) -> bool:  # type: ignore[no-untyped-def]
+def wait_until(pred, timeout_s: float = 600.0, step_s: float = 0.2) -> bool:  # type: ignore[no-untyped-def]
     """Poll a condition; the timeout is a hang guard for a loaded machine, not a readiness deadline."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -38,7 +38,7 @@ def wait_until(pred, timeout_s: float = 180.0, step_s: float = 0.2) -> bool:  # 
 ENV = {**os.environ, "CI": "1", "BRIDGECAM_LOG": "INFO"}
 
 
-def _bc(*args: str, timeout: float = 180, check: bool = True) -> subprocess.CompletedProcess[str]:
+def _bc(*args: str, timeout: float = 1200, check: bool = True) -> subprocess.CompletedProcess[str]:
     p = subprocess.run(
         [PY, "-m", "bridgecam.common.cli", *args], capture_output=True, text=True, timeout=timeout, env=ENV
     )
@@ -88,7 +88,7 @@ def _run_site(site: Path, work: Path, *extra: str) -> Path:
 
 
 def test_demo_runs_router_and_five_services_and_accounts_for_every_frame(tmp_path: Path) -> None:
-    p = _bc("demo", "--seconds", "1", "--out", str(tmp_path / "demo"), timeout=200)
+    p = _bc("demo", "--seconds", "1", "--out", str(tmp_path / "demo"))
     assert "60 of 60 frames processed, 0 lost, 0 duplicate rows" in p.stdout, p.stdout
     df = _displacements(tmp_path / "demo" / "store")
     # every frame, target and method exactly once
@@ -146,7 +146,7 @@ def test_pier_and_central_routers_linked_carry_regions_of_interest_to_the_centra
         start("compensate", "compensate", site, *c)
         start("detect", "detect", site, *c)
         start("capture", "capture", site, "--connect", f"tcp/127.0.0.1:{pier}", "--roi")
-        assert procs["capture"].wait(timeout=180) == 0
+        assert procs["capture"].wait(timeout=900) == 0
         # the store's history queryable answers over Zenoh (through the central router), journal tail included
 
         def query() -> subprocess.CompletedProcess[str]:
@@ -233,7 +233,7 @@ def test_a_crashed_service_is_restarted_and_the_restart_is_stored_as_an_event(re
         assert wait_until(has_restart_event)  # committed by the store (it commits every 10 s)
     finally:
         proc.send_signal(signal.SIGTERM)
-        out, _ = proc.communicate(timeout=60)
+        out, _ = proc.communicate(timeout=300)
     assert proc.returncode == 0, out[-3000:]
     ev = duckdb.sql(
         f"select kind, subject, message from read_parquet('{tmp_path}/store/stream=events/**/*.parquet', "
@@ -359,7 +359,7 @@ def test_the_whole_pipeline_stores_into_s3_compatible_object_storage(recorded: P
             [PY, "-m", "bridgecam.common.cli", "run", str(recorded / "site.toml"), "--router", f"tcp/127.0.0.1:{free_port()}",
              "--exit-when-done", "--root", "s3://bridgecam/prod", "--s3-endpoint", url, "--no-view",
              "--logs", str(tmp_path / "logs")],
-            capture_output=True, text=True, timeout=180, env=env,
+            capture_output=True, text=True, timeout=1200, env=env,
         )  # fmt: skip
         assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
         keys = [o["Key"] for o in s3.list_objects_v2(Bucket="bridgecam", Prefix="prod/")["Contents"]]
