@@ -30,6 +30,7 @@ PROVIDER: dict[str, str] = {
     "router": "services/common",
     "status": "services/common",
     "notify": "services/notify",
+    "acl": "services/common",
     "sim": "sim",
     "demo": "app",
     "run": "app",
