@@ -24,6 +24,9 @@ from bridgecam.schemas.keys import Keys
 from bridgecam.schemas.site import load_site, parse_site
 from bridgecam.sim.export import export_scenario
 
+# building a fresh environment with pip takes minutes on a busy machine: a condition (pip done), not a deadline
+pytestmark = pytest.mark.timeout(1800)
+
 HEAVY = ("numba", "llvmlite", "scipy", "rerun", "polars", "duckdb", "bridgecam.sim", "bridgecam.detect")
 N_FRAMES = 4
 
