@@ -186,12 +186,38 @@ class CompensationConfig(_Strict):
         default=0.02, gt=0, lt=1, description="|s_B g_B - s_A g_A| / mean below this is degenerate"
     )
     tilt_check_tolerance_deg: float = Field(default=0.5, gt=0, description="warn when the estimated tilt differs more")
-    out_of_plane: bool = Field(
-        default=False,
-        description="full pose: solve target motion along the bridge from the corner separation (costs x/y precision)",
+    weak_components: Literal["auto", "estimate", "hold"] = Field(
+        default="auto",
+        description=(
+            "full pose: camera roll and translation along the optical axis, which two references observe only "
+            "weakly. auto: each is estimated only while the data show it beyond its noise (METHOD.md §4, model "
+            "selection), else held at 0 as the paper does; estimate: always (6-DoF); hold: never (4-DoF)"
+        ),
+    )
+    out_of_plane: bool | Literal["auto"] = Field(
+        default="auto",
+        description=(
+            "full pose: solve each target's motion along the bridge (d_z) from its corner separation. auto: per "
+            "target, only while its d_z is beyond its noise; true: always; false: never (d_z = 0)"
+        ),
     )
     out_of_plane_window_s: float = Field(
-        default=10.0, ge=0, le=600, description="causal smoothing window of the out-of-plane estimate; 0 = per frame"
+        default=0.0,
+        ge=0,
+        le=600,
+        description="causal smoothing window of the d_z estimate; 0 = per frame (no lag: real motion needs it)",
+    )
+    model_window_frames: int = Field(
+        default=300, ge=1, le=100_000, description="frames over which auto decides what is estimated"
+    )
+    model_burst_z: float = Field(
+        default=6.0, gt=0, description="auto: an offset or a frame beyond this many sigma is estimated at once"
+    )
+    datum_frames: int = Field(
+        default=1,
+        ge=1,
+        le=10_000,
+        description="frames (all targets of the unit OK) averaged into a unit's datum (reference epoch)",
     )
 
 

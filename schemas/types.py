@@ -37,6 +37,15 @@ class DispFlag(IntFlag):
     TILT_MISMATCH = 32  # estimated tilt disagrees with the configured one
     HAZE = 64  # reference jitter above the haze threshold
     LARGE_UNCERTAINTY = 128
+    # model bits (what full pose estimated in this record; information, not quality): METHOD.md §4
+    ROLL_ESTIMATED = 256  # camera roll estimated (else held at 0, the paper's assumption)
+    TZ_ESTIMATED = 512  # camera translation along the optical axis estimated (else held at 0)
+    DZ_ESTIMATED = 1024  # the target's motion along the bridge (out of plane) estimated (else held at 0)
+    POSE_FAILED = 2048  # the camera pose did not converge or failed the consistency test: NaN
+
+
+QUALITY_FLAGS = ~(DispFlag.ROLL_ESTIMATED | DispFlag.TZ_ESTIMATED | DispFlag.DZ_ESTIMATED) & 0xFFFF
+"""Mask of the flags that describe quality: ``flags & QUALITY_FLAGS == 0`` is a clean record."""
 
 
 @dataclass

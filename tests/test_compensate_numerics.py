@@ -39,17 +39,17 @@ def test_far_range_pose_converges_and_a_warm_start_needs_fewer_steps_for_the_sam
     assert cold.converged and cold.n_iter <= 5
     warm = fullpose.estimate_pose_robust(CAM, P, c1, sig, cold.R_cam_from_world, cold.t_cam_m)
     assert warm.converged and warm.n_iter <= 2
-    np.testing.assert_allclose(warm.R_cam_from_world, cold.R_cam_from_world, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(warm.R_cam_from_world, cold.R_cam_from_world, rtol=0, atol=1e-14)
     np.testing.assert_allclose(warm.t_cam_m, cold.t_cam_m, rtol=0, atol=1e-12)
 
 
 def test_far_range_noisy_frames_are_not_flagged_large_uncertainty() -> None:
     comp = Compensator(site(["A", "B"], ["P"], also=["paper"]))
     rng = np.random.default_rng(3)
-    comp.process(observe(CW, *pose(), 0, sigma_px=0.004))
+    comp.process(observe(CW, *pose(), 0, sigma_px=0.01))
     for i in range(1, 12):
         R, t = pose((0.002 * i, -0.003 * i, 0.001), (0.0005 * i, 0.0, -0.001 * i))
-        res = comp.process(observe(CW, R, t, i, sigma_px=0.004, noise_px=0.01, rng=rng))
+        res = comp.process(observe(CW, R, t, i, sigma_px=0.01, noise_px=0.01, rng=rng))
         fp = [d for d in res.displacements if d.method == "full_pose"]
         assert len(fp) == 3 and all(np.isfinite(d.dx_mm) for d in fp)
         assert all(d.flags & DispFlag.LARGE_UNCERTAINTY == 0 for d in fp), [d.flags for d in fp]

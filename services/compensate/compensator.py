@@ -6,14 +6,24 @@
 targets included: their residual, ~0, is a noise/haze indicator), one :class:`~bridgecam.schemas.types.CameraMotion`
 per (unit, method) except ``none``, and events ``(kind, subject, message)``.
 
-Reference frame: per unit, the first frame in which all its references and measuring targets are usable
-(status OK or DOUBTFUL with finite corners). Until then its records are NaN + ``REFERENCE_MISSING``.
+Datum (reference epoch, :mod:`bridgecam.compensate.datum`): per unit, the mean corners over the first
+``datum_frames`` frames in which all its references and measuring targets are OK (never DOUBTFUL), or a datum
+loaded with :meth:`Compensator.set_datum` (a restart, ``bridgecam process --datum``). Until it is set the unit's
+records are NaN + ``REFERENCE_MISSING``.
+
+Full pose, model selection (METHOD.md §4; :mod:`bridgecam.compensate.modelselect`): the camera's roll and its
+translation along the optical axis are estimated only while the data show them beyond their noise (else held at
+0, the paper's assumption; ``weak_components``), and so is each target's motion along the bridge
+(``out_of_plane = "auto"``). What was estimated is recorded per record in the flags ``ROLL_ESTIMATED``,
+``TZ_ESTIMATED``, ``DZ_ESTIMATED`` (model bits, not quality). A pose that does not converge or whose residual
+fails the chi-square consistency test (also with two references: their two redundant degrees of freedom) gives
+NaN + ``POSE_FAILED`` and one ``pose_failed`` event per episode.
 
 Rules (DESIGN.md): a lost or doubtful target gives NaN with ``TARGET_LOST`` / ``TARGET_DOUBTFUL``, never a held
 value; a unit with fewer than two usable references gives NaN + ``REFERENCE_MISSING`` for the compensated
 methods; a degenerate unit gives NaN + ``DEGENERATE_UNIT`` and one ``degenerate_unit`` event.
 
-Event kinds: ``reference_set``, ``degenerate_unit``, ``target_lost``, ``target_doubtful``,
+Event kinds: ``reference_set`` (message: the datum's JSON), ``pose_failed``, ``degenerate_unit``, ``target_lost``, ``target_doubtful``,
 ``target_recovered``, ``reference_missing``, ``reference_disagrees``, ``tilt_mismatch``, ``tilt_unchecked``,
 ``haze``, ``haze_cleared``. State changes are reported once, on the transition.
 
@@ -28,13 +38,14 @@ from __future__ import annotations
 
 import logging
 from collections import deque
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from bridgecam.compensate import fullpose, paper, scale, tiltcheck
+from bridgecam.compensate import fullpose, modelselect, paper, scale, tiltcheck
+from bridgecam.compensate.datum import Datum, average_datum
 from bridgecam.schemas.camera import CameraModel
 from bridgecam.schemas.site import CompensationMethod, SiteConfig, UnitConfig
 from bridgecam.schemas.types import CameraMotion, DispFlag, Displacement, FrameObservations, FrameResult, TargetStatus
@@ -43,6 +54,19 @@ F64 = NDArray[np.float64]
 log = logging.getLogger(__name__)
 
 Event = tuple[str, str, str]
+_MethodResult = tuple[F64, F64, F64, F64, int, NDArray[np.int_]]  # d_mm, sigma_mm, dz_mm, scale_xy, unit, target flags
+
+
+def paper_gain(camera: CameraModel, centre_ref_xy_px: F64) -> F64:
+    """The paper's Scheimpflug gain (METHOD.md §3) from the camera model: ``p / f = 1 / f_x`` and ``tau_y``.
+
+    With a calibration, ``f_x`` (px) and ``tau_y`` both come from the calibration, so the paper path uses one
+    consistent camera; without one they are the configured focal length / pixel pitch and tilt.
+    """
+    pitch_um = 1.0  # only p / f enters: express f in units of one pixel pitch
+    return paper.scheimpflug_gain(
+        centre_ref_xy_px, camera.width_px, camera.height_px, camera.fx * pitch_um * 1e-3, pitch_um, camera.tau_y_rad
+    )
 
 
 @dataclass
@@ -53,6 +77,8 @@ class _UnitState:
     ids: list[str]  # references first, then measuring targets
     n_ref: int
     ref_seq: int | None = None
+    datum: Datum | None = None
+    pending: list[tuple[int, int, F64, F64]] = field(default_factory=list)  # (seq, t_ns, corners, sigma) to average
     corners_ref: F64 = field(default_factory=lambda: np.zeros((0, 2, 2)))
     sigma_ref: F64 = field(default_factory=lambda: np.zeros((0, 2, 2)))
     centre_ref: F64 = field(default_factory=lambda: np.zeros((0, 2)))
@@ -61,11 +87,14 @@ class _UnitState:
     sxy_mm_per_px: F64 = field(default_factory=lambda: np.zeros((0, 2)))
     gain: F64 = field(default_factory=lambda: np.zeros((0, 2)))
     points_m: F64 = field(default_factory=lambda: np.zeros((0, 2, 3)))
-    ref_cov_m2: F64 = field(default_factory=lambda: np.zeros((0, 3, 3)))
+    ref_cov_m2: dict[tuple[tuple[int, ...], bool], F64] = field(default_factory=dict)  # (held, d_z solved) -> cov
+    ref_pose_cov: F64 = field(default_factory=lambda: np.zeros((6, 6)))  # 6-DoF pose covariance of the datum
+    warm: dict[tuple[int, ...], tuple[F64, F64]] = field(default_factory=dict)  # held -> previous pose
+    weak: dict[int, modelselect.WeakTest] = field(default_factory=dict)  # pose component -> test
+    dz_tests: dict[str, modelselect.WeakTest] = field(default_factory=dict)  # target -> d_z test
+    pose_failed: bool = False
     fp_degenerate: str = ""
     degenerate_reported: bool = False
-    R: F64 = field(default_factory=lambda: np.eye(3))
-    t: F64 = field(default_factory=lambda: np.zeros(3))
     tilt_deg: float = float("nan")
     tilt_mismatch: bool = False
     haze_buf: F64 = field(default_factory=lambda: np.zeros((0, 0)))  # ring buffer (haze_window, 4 n_ref)
@@ -133,8 +162,8 @@ class Compensator:
     Parameters
     ----------
     site : SiteConfig
-        Units, targets and ``compensation`` (method, also_compute, degenerate_ratio,
-        tilt_check_tolerance_deg, out_of_plane).
+        Units, targets and ``compensation`` (method, also_compute, degenerate_ratio, tilt_check_tolerance_deg,
+        weak_components, out_of_plane, out_of_plane_window_s, model_window_frames, model_burst_z, datum_frames).
     camera : CameraModel or None
         The camera; ``site.camera.model()`` when None.
     haze_window_frames : int
@@ -144,7 +173,10 @@ class Compensator:
     large_sigma_mm : float
         ``LARGE_UNCERTAINTY`` when a corrected displacement's standard uncertainty (x or y) exceeds this.
     use_doubtful : bool
-        Use DOUBTFUL observations as if OK (flagged ``TARGET_DOUBTFUL``); default False: NaN + flag.
+        Use DOUBTFUL observations as if OK (flagged ``TARGET_DOUBTFUL``); default False: NaN + flag. The datum
+        never uses them.
+    datums : mapping of unit id to Datum, optional
+        Datums to start from (a restart; :meth:`set_datum`).
     """
 
     def __init__(
@@ -155,12 +187,14 @@ class Compensator:
         haze_threshold_mm: float = 0.2,
         large_sigma_mm: float = 2.0,
         use_doubtful: bool = False,
+        datums: Mapping[str, Datum] | None = None,
     ) -> None:
         self.site = site
         self.camera = camera if camera is not None else site.camera.model()
         comp = site.compensation
         methods = [comp.method.value] + [m.value for m in comp.also_compute]
         self.methods: list[str] = list(dict.fromkeys(methods))
+        self.settings = comp
         self.degenerate_ratio = comp.degenerate_ratio
         self.tilt_tolerance_deg = comp.tilt_check_tolerance_deg
         self.out_of_plane = comp.out_of_plane
@@ -174,10 +208,12 @@ class Compensator:
         self._spacing = {t.id: t.pattern.corner_spacing_mm for t in site.targets}
         self._target_state: dict[str, str] = {}
         self.reset_reference()
+        for d in (datums or {}).values():
+            self.set_datum(d)
 
     # ------------------------------------------------------------------ state
     def reset_reference(self) -> None:
-        """Forget every unit's reference frame; the next frame where a unit is complete becomes its reference."""
+        """Forget every unit's datum; the next ``datum_frames`` frames where a unit is all OK become its datum."""
         self._units = [
             _UnitState(unit=u, ids=list(u.references) + list(u.measuring), n_ref=len(u.references))
             for u in self.site.units
@@ -185,8 +221,28 @@ class Compensator:
 
     @property
     def reference_seq(self) -> dict[str, int | None]:
-        """Sequence number of each unit's reference frame (None while not yet set)."""
+        """Sequence number of the last frame of each unit's datum (None while not yet set)."""
         return {st.unit.id: st.ref_seq for st in self._units}
+
+    @property
+    def datums(self) -> dict[str, Datum]:
+        """The units' datums set so far."""
+        return {st.unit.id: st.datum for st in self._units if st.datum is not None}
+
+    def set_datum(self, datum: Datum) -> list[Event]:
+        """Use ``datum`` for its unit from now on (a loaded or re-baselined datum); returns the events.
+
+        Raises :class:`~bridgecam.compensate.datum.DatumError` when no unit has that id and those targets.
+        """
+        from bridgecam.compensate.datum import DatumError
+
+        for st in self._units:
+            if st.unit.id == datum.unit_id:
+                datum.check_unit(st.unit.id, st.ids)
+                events: list[Event] = []
+                self._set_reference(st, datum, events)
+                return events
+        raise DatumError(f"datum for unknown unit {datum.unit_id!r}")
 
     # ------------------------------------------------------------------ per frame
     def process(self, obs: FrameObservations) -> FrameResult:
@@ -199,7 +255,7 @@ class Compensator:
         for st in self._units:
             self._process_unit(st, obs, states, disp, motion, events)
         for kind, subject, msg in events:
-            log.info("%s %s: %s", kind, subject, msg)
+            log.info("%s %s: %s", kind, subject, msg if len(msg) < 300 else msg[:300] + "...")
         return FrameResult(seq=obs.seq, t_capture_ns=obs.t_capture_ns, displacements=disp, motion=motion, events=events)
 
     def _status(self, obs: FrameObservations, tid: str) -> str:
@@ -230,24 +286,37 @@ class Compensator:
                     events.append(("target_recovered", t.id, f"target {t.id} recovered"))
                 self._target_state[t.id] = new
 
-    def _set_reference(self, st: _UnitState, obs: FrameObservations, events: list[Event]) -> None:
-        cam = self.camera
+    def _collect_datum(
+        self, st: _UnitState, obs: FrameObservations, states: dict[str, str], events: list[Event]
+    ) -> None:
+        """Add this frame to the unit's datum when all its targets are OK; set the datum when enough frames."""
+        if not all(states[i] == "ok" for i in st.ids):
+            return
         c = np.array([obs.targets[i].corners_xy_px for i in st.ids], dtype=np.float64)
         sg = np.array([obs.targets[i].sigma_xy_px for i in st.ids], dtype=np.float64)
+        st.pending.append((obs.seq, obs.t_capture_ns, c, sg))
+        if len(st.pending) < self.settings.datum_frames:
+            return
+        seqs, ts, cs, sgs = zip(*st.pending)
+        st.pending = []
+        self._set_reference(st, average_datum(st.unit.id, st.ids, seqs, ts, cs, sgs), events)
+
+    def _set_reference(self, st: _UnitState, datum: Datum, events: list[Event]) -> None:
+        cam = self.camera
+        c = np.asarray(datum.corners_xy_px, dtype=np.float64)
         spacing = np.array([self._spacing[i] for i in st.ids])
-        st.ref_seq = obs.seq
+        st.datum = datum
+        st.pending = []
+        st.ref_seq = datum.seqs[-1]
         st.corners_ref = c
-        st.sigma_ref = fullpose.clean_sigma_px(sg)
+        st.sigma_ref = fullpose.clean_sigma_px(datum.sigma_xy_px)
         st.centre_ref = scale.target_centre_xy_px(c)
         st.sep_ref = c[:, 1, :] - c[:, 0, :]
         st.s_mm_per_px = np.array([scale.scale_factor_mm_per_px(c[k], spacing[k]) for k in range(len(st.ids))])
         st.sxy_mm_per_px = np.array(
             [scale.camera_scale_xy_mm_per_px(cam, c[k], spacing[k]) for k in range(len(st.ids))]
         )
-        cc = self.site.camera
-        st.gain = paper.scheimpflug_gain(
-            st.centre_ref, cam.width_px, cam.height_px, cc.focal_length_mm, cc.pixel_pitch_um, cam.tau_y_rad
-        )
+        st.gain = paper_gain(cam, st.centre_ref)
         st.points_m = np.array([fullpose.reconstruct_targets(cam, c[k], spacing[k]) for k in range(len(st.ids))])
         refs = list(range(st.n_ref))
         ratio = fullpose.depth_spread_ratio(st.points_m[refs])
@@ -256,25 +325,30 @@ class Compensator:
             st.fp_degenerate = (
                 f"references' depths differ by {ratio:.4f} of their mean < degenerate_ratio {self.degenerate_ratio}"
             )
-        st.ref_cov_m2 = fullpose.reference_covariance(cam, st.points_m, st.sigma_ref, refs, self.out_of_plane)
-        st.R, st.t = np.eye(3), np.zeros(3)
+        proj = cam.project(st.points_m[refs].reshape(-1, 3))
+        st.ref_pose_cov = fullpose.estimate_pose(
+            cam, st.points_m[refs].reshape(-1, 3), proj, st.sigma_ref[refs].reshape(-1, 2)
+        ).cov
+        st.ref_cov_m2 = {}
+        st.warm = {}
+        window, burst = self.settings.model_window_frames, self.settings.model_burst_z
+        st.weak = {k: modelselect.WeakTest(window, burst) for k in fullpose.HELD_COMPONENTS}
+        st.dz_tests = {tid: modelselect.WeakTest(window, burst) for tid in st.ids}
+        st.dz_hist = {}
+        st.pose_failed = False
         st.haze_buf = np.full((max(self.haze_window, 1), 4 * st.n_ref), np.nan)
         st.haze_count = st.haze_next = 0
         st.haze_on = False
         st.paper_ops = {}
-        events.append(("reference_set", st.unit.id, f"unit {st.unit.id}: reference frame seq {obs.seq}"))
-        # tilt self-check on all usable targets of this frame
-        usable = [o for o in obs.targets.values() if o.usable and o.status is TargetStatus.OK]
-        if len(usable) >= 2:
-            est = tiltcheck.estimate_tilt(
-                cam,
-                np.array([o.corners_xy_px for o in usable]),
-                np.array([o.sigma_xy_px for o in usable]),
-                max_sigma_deg=self.tilt_tolerance_deg / 2.0,
-            )
-        else:
-            est = tiltcheck.TiltEstimate(np.nan, np.nan, len(usable), "fewer than two usable targets")
+        events.append(("reference_set", st.unit.id, datum.to_json()))
+        self._tilt_check(st, c, datum.sigma_xy_px, events)
+
+    def _tilt_check(self, st: _UnitState, corners: F64, sigma: F64, events: list[Event]) -> None:
+        """Tilt self-check (METHOD.md §4) on the datum's corners of the unit's targets."""
+        cam = self.camera
+        est = tiltcheck.estimate_tilt(cam, corners, sigma, max_sigma_deg=self.tilt_tolerance_deg / 2.0)
         st.tilt_deg = est.tilt_deg
+        st.tilt_mismatch = False
         configured = float(np.rad2deg(cam.tau_y_rad))
         if not np.isfinite(est.tau_y_deg):
             events.append(("tilt_unchecked", st.unit.id, f"unit {st.unit.id}: tilt not checked: {est.reason}"))
@@ -296,17 +370,42 @@ class Compensator:
         motion: list[CameraMotion],
         events: list[Event],
     ) -> None:
-        n = len(st.ids)
         state = [states[i] for i in st.ids]
-        if st.ref_seq is None:
-            if all(s != "lost" for s in state):
-                self._set_reference(st, obs, events)
-            else:
+        if st.datum is None:
+            self._collect_datum(st, obs, states, events)
+            if st.datum is None:
                 for k, tid in enumerate(st.ids):
                     flags = int(DispFlag.REFERENCE_MISSING) | int(self._target_flag(state[k]))
                     for m in self.methods:
                         disp.append(self._nan_record(obs, st, tid, m, int(flags)))
                 return
+        valid, c, sig = self._frame_corners(st, obs, state)
+        base = np.array([int(self._target_flag(s)) for s in state])
+        if st.tilt_mismatch:
+            base |= int(DispFlag.TILT_MISMATCH)
+        raw, sigma_raw = self._uncorrected(st, c, sig)
+        refs_ok = self._usable_references(st, valid, events)
+        results: dict[str, _MethodResult] = {}
+        for m in self.methods:
+            if m == CompensationMethod.none.value:
+                n = len(st.ids)
+                sxy = np.column_stack([st.s_mm_per_px] * 2)
+                results[m] = (raw, sigma_raw, np.full(n, np.nan), sxy, 0, np.zeros(n, dtype=int))
+            elif m == CompensationMethod.paper.value:
+                results[m] = self._paper(st, obs, raw, sigma_raw, refs_ok, motion, events)
+            else:
+                results[m] = self._full_pose(st, obs, c, sig, refs_ok, valid, motion, events)
+        self._haze(st, c, valid, results[self.primary][0], events)
+        if st.haze_on:
+            base |= int(DispFlag.HAZE)
+        for m in self.methods:
+            self._emit(st, obs, m, raw, valid, base, results[m], disp)
+
+    def _frame_corners(
+        self, st: _UnitState, obs: FrameObservations, state: list[str]
+    ) -> tuple[NDArray[np.bool_], F64, F64]:
+        """Usable mask, corners and cleaned uncertainties ``(n, 2, 2)`` of the unit's targets (NaN if unusable)."""
+        n = len(st.ids)
         valid = np.array([s == "ok" or (s == "doubtful" and self.use_doubtful) for s in state])
         c = np.full((n, 2, 2), np.nan)
         sig = np.full((n, 2, 2), np.nan)
@@ -314,16 +413,18 @@ class Compensator:
             if valid[k]:
                 c[k] = obs.targets[tid].corners_xy_px
                 sig[k] = obs.targets[tid].sigma_xy_px
-        sig = fullpose.clean_sigma_px(sig)
-        base = np.array([int(self._target_flag(s)) for s in state])
-        if st.tilt_mismatch:
-            base |= int(DispFlag.TILT_MISMATCH)
-        # Eq. 2 and its uncertainty (current and reference image noise)
-        centre = scale.target_centre_xy_px(c)
-        raw = scale.uncorrected_displacement_mm(centre, st.centre_ref, st.s_mm_per_px)
+        return valid, c, fullpose.clean_sigma_px(sig)
+
+    @staticmethod
+    def _uncorrected(st: _UnitState, c: F64, sig: F64) -> tuple[F64, F64]:
+        """Eq. 2 and its uncertainty (current and datum image noise), ``(n, 2)`` mm each."""
+        raw = scale.uncorrected_displacement_mm(scale.target_centre_xy_px(c), st.centre_ref, st.s_mm_per_px)
         sc_cur = np.sqrt(np.sum(sig**2, axis=1)) / 2.0
         sc_ref = np.sqrt(np.sum(st.sigma_ref**2, axis=1)) / 2.0
-        sigma_raw = st.s_mm_per_px[:, None] * np.sqrt(sc_cur**2 + sc_ref**2)
+        return raw, st.s_mm_per_px[:, None] * np.sqrt(sc_cur**2 + sc_ref**2)
+
+    @staticmethod
+    def _usable_references(st: _UnitState, valid: NDArray[np.bool_], events: list[Event]) -> list[int]:
         refs_ok = [k for k in range(st.n_ref) if valid[k]]
         if len(refs_ok) < 2 and not st.missing_reported:
             events.append(
@@ -332,58 +433,51 @@ class Compensator:
             st.missing_reported = True
         elif len(refs_ok) >= 2:
             st.missing_reported = False
-        results: dict[str, tuple[F64, F64, F64, F64, int, F64]] = {}
-        for m in self.methods:
-            if m == CompensationMethod.none.value:
-                results[m] = (
-                    raw,
-                    sigma_raw,
-                    np.full(n, np.nan),
-                    np.column_stack([st.s_mm_per_px] * 2),
-                    0,
-                    np.zeros(n, dtype=int),
-                )
-            elif m == CompensationMethod.paper.value:
-                results[m] = self._paper(st, obs, raw, sigma_raw, refs_ok, motion, events)
-            else:
-                results[m] = self._full_pose(st, obs, c, sig, refs_ok, valid, motion, events)
-        self._haze(st, c, valid, results[self.primary][0], events)
-        if st.haze_on:
-            base |= int(DispFlag.HAZE)
-        raw_l = raw.tolist()
-        roles = [self._role[tid] for tid in st.ids]
+        return refs_ok
+
+    def _emit(
+        self,
+        st: _UnitState,
+        obs: FrameObservations,
+        method: str,
+        raw: F64,
+        valid: NDArray[np.bool_],
+        base: NDArray[np.int_],
+        result: _MethodResult,
+        disp: list[Displacement],
+    ) -> None:
+        """One :class:`Displacement` per target of the unit for ``method``."""
+        d_mm, s_mm, dz_mm, sxy, uflags, tflags = result
+        ok = valid & np.all(np.isfinite(d_mm), axis=1)
+        flags = base | uflags | tflags
+        if method != CompensationMethod.none.value:
+            with np.errstate(invalid="ignore"):
+                large = ok & (np.fmax(s_mm[:, 0], s_mm[:, 1]) > self.large_sigma_mm)
+            flags = np.where(large, flags | int(DispFlag.LARGE_UNCERTAINTY), flags)
+        raw_l, d_l, s_l, dz_l, sxy_l = raw.tolist(), d_mm.tolist(), s_mm.tolist(), dz_mm.tolist(), sxy.tolist()
         nan = float("nan")
-        for m in self.methods:
-            d_mm, s_mm, dz_mm, sxy, uflags, tflags = results[m]
-            ok = valid & np.all(np.isfinite(d_mm), axis=1)
-            flags = base | uflags | tflags
-            if m != CompensationMethod.none.value:
-                with np.errstate(invalid="ignore"):
-                    large = ok & (np.fmax(s_mm[:, 0], s_mm[:, 1]) > self.large_sigma_mm)
-                flags = np.where(large, flags | int(DispFlag.LARGE_UNCERTAINTY), flags)
-            d_l, s_l, dz_l, sxy_l = d_mm.tolist(), s_mm.tolist(), dz_mm.tolist(), sxy.tolist()
-            for k, tid in enumerate(st.ids):
-                good = bool(ok[k])
-                disp.append(
-                    Displacement(
-                        seq=obs.seq,
-                        t_capture_ns=obs.t_capture_ns,
-                        target_id=tid,
-                        unit_id=st.unit.id,
-                        role=roles[k],
-                        method=m,
-                        raw_dx_mm=raw_l[k][0],
-                        raw_dy_mm=raw_l[k][1],
-                        dx_mm=d_l[k][0] if good else nan,
-                        dy_mm=d_l[k][1] if good else nan,
-                        dz_mm=dz_l[k] if good else nan,
-                        sigma_dx_mm=s_l[k][0] if good else nan,
-                        sigma_dy_mm=s_l[k][1] if good else nan,
-                        scale_x_mm_per_px=sxy_l[k][0],
-                        scale_y_mm_per_px=sxy_l[k][1],
-                        flags=int(flags[k]),
-                    )
+        for k, tid in enumerate(st.ids):
+            good = bool(ok[k])
+            disp.append(
+                Displacement(
+                    seq=obs.seq,
+                    t_capture_ns=obs.t_capture_ns,
+                    target_id=tid,
+                    unit_id=st.unit.id,
+                    role=self._role[tid],
+                    method=method,
+                    raw_dx_mm=raw_l[k][0],
+                    raw_dy_mm=raw_l[k][1],
+                    dx_mm=d_l[k][0] if good else nan,
+                    dy_mm=d_l[k][1] if good else nan,
+                    dz_mm=dz_l[k] if good else nan,
+                    sigma_dx_mm=s_l[k][0] if good else nan,
+                    sigma_dy_mm=s_l[k][1] if good else nan,
+                    scale_x_mm_per_px=sxy_l[k][0],
+                    scale_y_mm_per_px=sxy_l[k][1],
+                    flags=int(flags[k]),
                 )
+            )
 
     # ------------------------------------------------------------------ methods
     def _paper(
@@ -395,20 +489,20 @@ class Compensator:
         refs_ok: list[int],
         motion: list[CameraMotion],
         events: list[Event],
-    ) -> tuple[F64, F64, F64, F64, int, F64]:
+    ) -> _MethodResult:
         n = len(st.ids)
         nan2 = np.full((n, 2), np.nan)
         sxy = np.column_stack([st.s_mm_per_px] * 2)
         tflags = np.zeros(n, dtype=int)
         k_px = np.full(2, np.nan)
         delta = np.full(2, np.nan)
-        out: tuple[F64, F64, F64, F64, int, F64]
+        out: _MethodResult
         if len(refs_ok) < 2:
             out = (nan2, nan2, np.full(n, np.nan), sxy, int(DispFlag.REFERENCE_MISSING), tflags)
         else:
             key = tuple(refs_ok)
             op = st.paper_ops.get(key)
-            if op is None:  # the operator depends only on the reference frame and the usable references
+            if op is None:  # the operator depends only on the datum and the usable references
                 try:
                     op = paper.paper_operator(st.s_mm_per_px, st.gain, refs_ok, self.degenerate_ratio, st.unit.id)
                 except paper.DegenerateUnitError as exc:
@@ -454,15 +548,13 @@ class Compensator:
         valid: NDArray[np.bool_],
         motion: list[CameraMotion],
         events: list[Event],
-    ) -> tuple[F64, F64, F64, F64, int, F64]:
+    ) -> _MethodResult:
         n = len(st.ids)
         nan2 = np.full((n, 2), np.nan)
         tflags = np.zeros(n, dtype=int)
         uflags = 0
         d_mm, s_mm, dz = nan2, nan2, np.full(n, np.nan)
-        centre = np.full(3, np.nan)
-        rot = np.full(3, np.nan)
-        rms = float("nan")
+        est: fullpose.PoseEstimate | None = None
         if len(refs_ok) < 2:
             uflags = int(DispFlag.REFERENCE_MISSING)
         elif st.fp_degenerate:
@@ -471,71 +563,169 @@ class Compensator:
                 events.append(("degenerate_unit", st.unit.id, f"unit {st.unit.id}, full pose: {st.fp_degenerate}"))
                 st.degenerate_reported = True
         else:
-            est = fullpose.estimate_pose_robust(self.camera, st.points_m[refs_ok], c[refs_ok], sig[refs_ok], st.R, st.t)
-            rejected = {st.ids[refs_ok[j]] for j in est.rejected}
-            for rid in sorted(rejected - st.disagreeing):
-                events.append(
-                    (
-                        "reference_disagrees",
-                        rid,
-                        f"unit {st.unit.id}: reference {rid} disagrees with the others; rejected",
-                    )
-                )
-            if est.inconsistent and "*" not in st.disagreeing:
-                events.append(
-                    ("reference_disagrees", st.unit.id, f"unit {st.unit.id}: references inconsistent, none singled out")
-                )
-                rejected.add("*")
-            st.disagreeing = rejected
-            if rejected:
-                uflags |= int(DispFlag.REFERENCE_DISAGREES)
-            if not est.converged or est.inconsistent:
-                uflags |= int(DispFlag.LARGE_UNCERTAINTY)
-            if est.converged:
-                st.R, st.t = est.R_cam_from_world, est.t_cam_m
-            idx = np.flatnonzero(valid)
-            d, cov = fullpose.solve_target_displacement(
-                self.camera,
-                est.R_cam_from_world,
-                est.t_cam_m,
-                st.points_m[idx],
-                c[idx],
-                sig[idx],
-                est.cov,
-                self.out_of_plane,
-            )
-            if self.out_of_plane and self.out_of_plane_window_s > 0:
-                d, cov = self._smoothed_out_of_plane(st, obs, idx, d, cov, est, c, sig)
-            cov = cov + st.ref_cov_m2[idx]
-            d_mm = nan2.copy()
-            s_mm = nan2.copy()
-            d_mm[idx] = d[:, :2] * 1e3
-            s_mm[idx] = np.sqrt(np.stack([cov[:, 0, 0], cov[:, 1, 1]], axis=1)) * 1e3
-            dz[idx] = d[:, 2] * 1e3
-            for j in est.rejected:
-                tflags[refs_ok[j]] |= int(DispFlag.REFERENCE_DISAGREES)
-            centre = est.camera_centre_m * 1e3
-            rot = est.camera_rotation_deg
-            rms = est.rms_px
-        motion.append(
-            CameraMotion(
-                seq=obs.seq,
-                t_capture_ns=obs.t_capture_ns,
-                unit_id=st.unit.id,
-                method="full_pose",
-                delta_x_mm=float(centre[0]),
-                delta_y_mm=float(centre[1]),
-                delta_z_mm=float(centre[2]),
-                rot_x_deg=float(rot[0]),
-                rot_y_deg=float(rot[1]),
-                rot_z_deg=float(rot[2]),
-                k_x_px=float("nan"),
-                k_y_px=float("nan"),
-                reference_rms_px=rms,
-                tilt_estimate_deg=st.tilt_deg,
-            )
-        )
+            est, uflags = self._pose(st, c, sig, refs_ok, events)
+            if est is not None:
+                d_mm, s_mm, dz, tflags = self._targets(st, obs, est, c, sig, valid)
+                for j in est.rejected:
+                    tflags[refs_ok[j]] |= int(DispFlag.REFERENCE_DISAGREES)
+        motion.append(self._pose_record(st, obs, est))
         return d_mm, s_mm, dz, st.sxy_mm_per_px, uflags, tflags
+
+    def _pose(
+        self, st: _UnitState, c: F64, sig: F64, refs_ok: list[int], events: list[Event]
+    ) -> tuple[fullpose.PoseEstimate | None, int]:
+        """The frame's pose under the selected model and the unit flags; None (+ ``POSE_FAILED``) when it failed.
+
+        The 6-DoF pose is always solved: its residual is the consistency test and its roll / t_z feed the model
+        selection (:mod:`bridgecam.compensate.modelselect`); the held model is then solved warm-started.
+        """
+        cam = self.camera
+        R0, t0 = st.warm.get((), (np.eye(3), np.zeros(3)))
+        full = fullpose.estimate_pose_robust(cam, st.points_m[refs_ok], c[refs_ok], sig[refs_ok], R0, t0)
+        uflags = self._rejections(st, full, refs_ok, events)
+        inconsistent = full.inconsistent or (
+            len(refs_ok) == 2 and full.dof > 0 and full.chi2 > fullpose.chi2_limit(fullpose.OUTLIER_P, full.dof)
+        )
+        if not full.converged or inconsistent:
+            if not st.pose_failed:
+                why = (
+                    "did not converge"
+                    if not full.converged
+                    else f"is inconsistent (chi2 {full.chi2:.1f}, dof {full.dof})"
+                )
+                events.append(("pose_failed", st.unit.id, f"unit {st.unit.id}: camera pose {why}: records are NaN"))
+            st.pose_failed = True
+            return None, uflags | int(DispFlag.POSE_FAILED)
+        st.pose_failed = False
+        st.warm[()] = (full.R_cam_from_world, full.t_cam_m)
+        held = self._held_components(st, full)
+        est = full
+        if held:
+            R0, t0 = st.warm.get(held, (np.eye(3), np.zeros(3)))
+            used = full.used
+            est = fullpose.estimate_pose(
+                cam,
+                st.points_m[refs_ok][used].reshape(-1, 3),
+                c[refs_ok][used].reshape(-1, 2),
+                sig[refs_ok][used].reshape(-1, 2),
+                R0,
+                t0,
+                held=held,
+            )
+            est.used, est.rejected = full.used, full.rejected
+            if not est.converged:
+                return None, uflags | int(DispFlag.POSE_FAILED)
+            st.warm[held] = (est.R_cam_from_world, est.t_cam_m)
+        if fullpose.ROLL not in held:
+            uflags |= int(DispFlag.ROLL_ESTIMATED)
+        if fullpose.TZ not in held:
+            uflags |= int(DispFlag.TZ_ESTIMATED)
+        return est, uflags
+
+    def _held_components(self, st: _UnitState, full: fullpose.PoseEstimate) -> tuple[int, ...]:
+        """Pose components held at 0 in this frame (``weak_components``; METHOD.md §4 model selection)."""
+        mode = self.settings.weak_components
+        if mode == "estimate":
+            return ()
+        if mode == "hold":
+            return fullpose.HELD_COMPONENTS
+        x = np.concatenate([fullpose.rotvec_from_rotation(full.R_cam_from_world), full.camera_centre_m])
+        var, var_datum = np.diagonal(full.cov), np.diagonal(st.ref_pose_cov)
+        held = []
+        for k in fullpose.HELD_COMPONENTS:
+            if not st.weak[k].update(float(x[k]), float(var[k]), float(var_datum[k])):
+                held.append(k)
+        return tuple(held)
+
+    def _rejections(self, st: _UnitState, est: fullpose.PoseEstimate, refs_ok: list[int], events: list[Event]) -> int:
+        """Events and flags for references the robust pose rejected (>= 3 references)."""
+        rejected = {st.ids[refs_ok[j]] for j in est.rejected}
+        for rid in sorted(rejected - st.disagreeing):
+            events.append(
+                ("reference_disagrees", rid, f"unit {st.unit.id}: reference {rid} disagrees with the others; rejected")
+            )
+        if est.inconsistent and "*" not in st.disagreeing:
+            events.append(
+                ("reference_disagrees", st.unit.id, f"unit {st.unit.id}: references inconsistent, none singled out")
+            )
+        if est.inconsistent:
+            rejected.add("*")
+        st.disagreeing = rejected
+        return int(DispFlag.REFERENCE_DISAGREES) if rejected else 0
+
+    def _targets(
+        self,
+        st: _UnitState,
+        obs: FrameObservations,
+        est: fullpose.PoseEstimate,
+        c: F64,
+        sig: F64,
+        valid: NDArray[np.bool_],
+    ) -> tuple[F64, F64, F64, NDArray[np.int_]]:
+        """Every usable target's displacement under the pose: ``d_mm (n, 2)``, ``sigma (n, 2)``, ``dz_mm (n,)``,
+        target flags; ``d_z`` is solved for the targets the out-of-plane setting selects."""
+        n = len(st.ids)
+        idx = np.flatnonzero(valid)
+        R, t, P = est.R_cam_from_world, est.t_cam_m, st.points_m[idx]
+        mode = self.out_of_plane
+        d, cov = fullpose.solve_target_displacement(self.camera, R, t, P, c[idx], sig[idx], est.cov, mode is True)
+        dz_on = np.full(len(idx), mode is True)
+        if mode == "auto":
+            d3, cov3 = fullpose.solve_target_displacement(self.camera, R, t, P, c[idx], sig[idx], est.cov, True)
+            dz_l, var_l = d3[:, 2].tolist(), cov3[:, 2, 2].tolist()
+            var_datum = self._ref_cov(st, est.held, True)[idx, 2, 2].tolist()
+            dz_on = np.array(
+                [st.dz_tests[st.ids[k]].update(dz_l[j], var_l[j], var_datum[j]) for j, k in enumerate(idx)], dtype=bool
+            )
+            d = np.where(dz_on[:, None], d3, d)
+            cov = np.where(dz_on[:, None, None], cov3, cov)
+        if dz_on.any() and self.out_of_plane_window_s > 0:
+            on = idx[dz_on]
+            d_s, cov_s = self._smoothed_out_of_plane(st, obs, on, d[dz_on], cov[dz_on], est, c, sig)
+            d[dz_on], cov[dz_on] = d_s, cov_s
+        ref_cov = np.where(
+            dz_on[:, None, None], self._ref_cov(st, est.held, True)[idx], self._ref_cov(st, est.held, False)[idx]
+        )
+        cov = np.nan_to_num(cov) + np.nan_to_num(ref_cov)
+        d_mm = np.full((n, 2), np.nan)
+        s_mm = np.full((n, 2), np.nan)
+        dz = np.full(n, np.nan)
+        d_mm[idx] = d[:, :2] * 1e3
+        s_mm[idx] = np.sqrt(np.stack([cov[:, 0, 0], cov[:, 1, 1]], axis=1)) * 1e3
+        dz[idx] = np.where(dz_on, d[:, 2] * 1e3, np.nan)
+        tflags = np.zeros(n, dtype=int)
+        tflags[idx[dz_on]] |= int(DispFlag.DZ_ESTIMATED)
+        return d_mm, s_mm, dz, tflags
+
+    def _ref_cov(self, st: _UnitState, held: tuple[int, ...], dz: bool) -> F64:
+        """Covariance the datum's own corner noise adds to every displacement, for one model (cached)."""
+        key = (held, dz)
+        cov = st.ref_cov_m2.get(key)
+        if cov is None:
+            refs = list(range(st.n_ref))
+            cov = fullpose.reference_covariance(self.camera, st.points_m, st.sigma_ref, refs, dz, held=held)
+            st.ref_cov_m2[key] = cov
+        return cov
+
+    def _pose_record(self, st: _UnitState, obs: FrameObservations, est: fullpose.PoseEstimate | None) -> CameraMotion:
+        centre = est.camera_centre_m * 1e3 if est is not None else np.full(3, np.nan)
+        rot = est.camera_rotation_deg if est is not None else np.full(3, np.nan)
+        return CameraMotion(
+            seq=obs.seq,
+            t_capture_ns=obs.t_capture_ns,
+            unit_id=st.unit.id,
+            method="full_pose",
+            delta_x_mm=float(centre[0]),
+            delta_y_mm=float(centre[1]),
+            delta_z_mm=float(centre[2]),
+            rot_x_deg=float(rot[0]),
+            rot_y_deg=float(rot[1]),
+            rot_z_deg=float(rot[2]),
+            k_x_px=float("nan"),
+            k_y_px=float("nan"),
+            reference_rms_px=est.rms_px if est is not None else float("nan"),
+            tilt_estimate_deg=st.tilt_deg,
+        )
 
     # ------------------------------------------------------------------ helpers
     def _smoothed_out_of_plane(
@@ -545,7 +735,7 @@ class Compensator:
         idx: NDArray[np.intp],
         d: F64,
         cov: F64,
-        est: Any,
+        est: fullpose.PoseEstimate,
         c: F64,
         sig: F64,
     ) -> tuple[F64, F64]:

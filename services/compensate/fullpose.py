@@ -56,6 +56,14 @@ DEFAULT_SIGMA_PX = 0.05
 """Corner standard uncertainty used when an observation carries none (NaN)."""
 SIGMA_FLOOR_PX = 1e-3
 """Smallest corner standard uncertainty used as weight (exact synthetic corners report 0)."""
+ROLL = 2
+"""Index of the rotation about the optical axis (roll) in the pose vector ``(rot_x, rot_y, rot_z, t_x, t_y, t_z)``."""
+TZ = 5
+"""Index of the translation along the optical axis."""
+HELD_COMPONENTS = (ROLL, TZ)
+"""The pose components a two-reference unit observes only weakly; each is held at 0 unless the data show it."""
+OUTLIER_P = 1e-6
+"""Tail probability of the chi-square residual test of a pose (consistency of the references)."""
 _STEP_FLOOR = 64.0 * float(np.finfo(np.float64).eps)
 """Floating-point floor of a whitened Gauss-Newton update, per unit of the largest whitened column norm."""
 
@@ -143,7 +151,7 @@ def pose_jacobian(camera: CameraModel, R: F64, t: F64, points_world_m: F64) -> t
 
 
 @lru_cache(maxsize=256)
-def _chi2_limit(outlier_p: float, dof: int) -> float:
+def chi2_limit(outlier_p: float, dof: int) -> float:
     """Upper ``outlier_p`` quantile of the chi-square distribution with ``dof`` degrees of freedom (cached)."""
     return float(_chi2.isf(outlier_p, dof))
 
@@ -164,6 +172,7 @@ class PoseEstimate:
     inconsistent: bool = False  # residual test failed and no single reference could be blamed
     converged: bool = True
     n_iter: int = 0  # Gauss-Newton updates applied
+    held: tuple[int, ...] = ()  # pose components held at 0 (indices into rot_x, rot_y, rot_z, t_x, t_y, t_z)
 
     @property
     def camera_centre_m(self) -> F64:
@@ -187,6 +196,7 @@ def estimate_pose(
     prior_sigma_m: float = 1.0,
     max_iter: int = 20,
     tol: float = 1e-6,
+    held: tuple[int, ...] = (),
 ) -> PoseEstimate:
     """Weighted Gauss-Newton pose from 3-D/2-D correspondences with the tilted model.
 
@@ -207,6 +217,10 @@ def estimate_pose(
         term is the floating-point floor of the update: a rotation known to 1e-16 rad moves whitened
         residuals by ``1e-16 |column|``, about 1e-8 at 50 m with 0.004 px corners, so a tighter tolerance
         is passed only by chance (the former default 1e-9 flagged most far-range frames as not converged).
+    held : tuple of int
+        Pose components held at 0 (reference pose), indices into ``(rot_x, rot_y, rot_z, t_x, t_y, t_z)``: the
+        rotation vector of ``R`` and the camera centre ``-R^T t``; e.g. ``(ROLL,)`` or ``(ROLL, TZ)``
+        (:data:`HELD_COMPONENTS`). Their rows and columns of ``cov`` are 0.
 
     Returns
     -------
@@ -215,51 +229,75 @@ def estimate_pose(
     pts = np.asarray(points_world_m, dtype=np.float64).reshape(-1, 3)
     obs = np.asarray(obs_xy_px, dtype=np.float64).reshape(-1, 2)
     wsq = 1.0 / np.asarray(sigma_xy_px, dtype=np.float64).reshape(-1, 2)
-    R = np.eye(3) if R0 is None else np.array(R0, dtype=np.float64)
-    t = np.zeros(3) if t0 is None else np.array(t0, dtype=np.float64)
-    prior_w = np.array([1.0 / prior_sigma_rad] * 3 + [1.0 / prior_sigma_m] * 3)
-    prior_w2 = prior_w**2
-    eye6 = np.eye(6)
+    free = np.array([k not in held for k in range(6)])
+    R, t = _hold(np.eye(3) if R0 is None else np.array(R0, dtype=np.float64), t0, free)
+    prior_w2 = (np.array([1.0 / prior_sigma_rad] * 3 + [1.0 / prior_sigma_m] * 3) ** 2)[free]
+    eye = np.eye(int(free.sum()))
     converged = False
     n_iter = 0
     proj, jac = pose_jacobian(camera, R, t, pts)
     for _ in range(max_iter):
         r = ((obs - proj) * wsq).reshape(-1)
-        A = (jac * wsq[:, :, None]).reshape(-1, 6)
-        x_now = np.concatenate([rotvec_from_rotation(R), t])
+        A = (jac * wsq[:, :, None]).reshape(-1, 6)[:, free]
+        x_now = np.concatenate([rotvec_from_rotation(R), t])[free]
         # least squares on [A; diag(prior_w)] x = [r; -prior_w x_now], columns scaled to unit norm
         AtA = A.T @ A
         col = np.sqrt(np.diagonal(AtA) + prior_w2)
-        N = (AtA + eye6 * prior_w2) / (col[:, None] * col[None, :])
+        N = (AtA + eye * prior_w2) / (col[:, None] * col[None, :])
         g = (A.T @ r - prior_w2 * x_now) / col
         step_w = np.linalg.solve(N, g)
-        step = step_w / col
+        step = np.zeros(6)
+        step[free] = step_w / col
         R = rotation_from_rotvec(step[:3]) @ R
         t = t + step[3:]
+        if not free.all():
+            R, t = _hold(R, t, free)
         n_iter += 1
         proj, jac = pose_jacobian(camera, R, t, pts)
         if np.max(np.abs(step_w)) < max(tol, _STEP_FLOOR * float(col.max())):
             converged = True
             break
     res = (obs - proj) * wsq
-    A = (jac * wsq[:, :, None]).reshape(-1, 6)
+    A = (jac * wsq[:, :, None]).reshape(-1, 6)[:, free]
     AtA = A.T @ A
     info = AtA + np.diag(prior_w2)
     col = np.sqrt(np.diagonal(AtA)) + 1e-300
     sv = np.linalg.svd(A / col, compute_uv=False)
     cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
     chi2 = float(np.sum(res**2))
+    cov = np.zeros((6, 6))
+    cov[np.ix_(free, free)] = np.linalg.inv(info)
     return PoseEstimate(
         R_cam_from_world=R,
         t_cam_m=t,
-        cov=np.asarray(np.linalg.inv(info), dtype=np.float64),
+        cov=cov,
         rms_px=float(np.sqrt(np.mean((obs - proj) ** 2)) * np.sqrt(2.0)),
         chi2=chi2,
-        dof=int(obs.size - 6),
+        dof=int(obs.size - int(free.sum())),
         condition=cond,
         converged=converged,
         n_iter=n_iter,
+        held=tuple(held),
     )
+
+
+def _hold(R: F64, t: F64 | None, free: NDArray[np.bool_]) -> tuple[F64, F64]:
+    """Project a pose onto the model: the held components of ``rotvec(R)`` and of the camera centre set to 0.
+
+    A held translation is one of the camera centre ``C = -R^T t`` (the camera does not move along that axis of
+    the datum frame), not of ``t``, which also moves when the camera only rotates.
+    """
+    t = np.zeros(3) if t is None else np.array(t, dtype=np.float64)
+    if free.all():
+        return R, t
+    w = rotvec_from_rotation(R)
+    w[~free[:3]] = 0.0
+    R = rotation_from_rotvec(w)
+    if not free[3:].all():
+        C = -R.T @ t
+        C[~free[3:]] = 0.0
+        t = -R @ C
+    return R, t
 
 
 def estimate_pose_robust(
@@ -269,7 +307,7 @@ def estimate_pose_robust(
     ref_sigma_xy_px: F64,
     R0: F64 | None = None,
     t0: F64 | None = None,
-    outlier_p: float = 1e-6,
+    outlier_p: float = OUTLIER_P,
     **kwargs: Any,
 ) -> PoseEstimate:
     """Pose from r >= 2 reference targets, rejecting one disagreeing reference when r >= 3.
@@ -304,7 +342,7 @@ def estimate_pose_robust(
         return est
 
     full = fit(list(range(r)))
-    if r < 3 or full.dof <= 0 or full.chi2 <= _chi2_limit(outlier_p, full.dof):
+    if r < 3 or full.dof <= 0 or full.chi2 <= chi2_limit(outlier_p, full.dof):
         return full
     best: PoseEstimate | None = None
     best_out = -1
@@ -313,7 +351,7 @@ def estimate_pose_robust(
         if best is None or sub.chi2 < best.chi2:
             best, best_out = sub, k
     assert best is not None
-    if best.dof > 0 and best.chi2 <= _chi2_limit(outlier_p, best.dof):
+    if best.dof > 0 and best.chi2 <= chi2_limit(outlier_p, best.dof):
         best.rejected = [best_out]
         return best
     full.inconsistent = True

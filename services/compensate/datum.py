@@ -1,0 +1,179 @@
+"""A unit's datum (reference epoch) as data (DESIGN.md rule 15): build, serialise, persist, load.
+
+Every displacement of a unit is relative to its datum: the corner positions of all its targets at the reference
+epoch, averaged over ``datum_frames`` frames in which every target of the unit was OK. The datum is written to a
+local state file when it is set (atomic: temporary file, fsync, rename, fsync of the directory) and published as
+an event (``reference_set``, whose message is the datum's JSON); a restarted compensator, or ``bridgecam process
+--datum FILE``, loads it instead of taking a new reference, so a restart never moves the zero. It changes only by
+an explicit re-baseline (``bridgecam compensate --rebaseline`` / ``bridgecam process --rebaseline``), which writes
+a ``rebaseline`` event with the old and the new datum.
+
+State file: JSON ``{"version": 1, "units": {unit_id: datum}}``; a datum is ``{"version", "unit_id",
+"target_ids", "t_capture_ns", "seqs", "corners_xy_px", "sigma_xy_px"}`` (corners ``(n, 2, 2)`` px, targets in
+the unit's order: references first).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+F64 = NDArray[np.float64]
+
+DATUM_VERSION = 1
+
+
+class DatumError(ValueError):
+    """A datum or state file that cannot be used (unreadable, wrong version, wrong targets); names the reason."""
+
+
+@dataclass(frozen=True)
+class Datum:
+    """One unit's datum.
+
+    Attributes
+    ----------
+    unit_id : str
+    target_ids : tuple of str
+        The unit's targets, references first (the compensator's order).
+    t_capture_ns : int
+        Capture time of the first frame used.
+    seqs : tuple of int
+        The frames averaged.
+    corners_xy_px : (n, 2, 2) float
+        Mean corner positions per target.
+    sigma_xy_px : (n, 2, 2) float
+        Standard uncertainty of the means (per-frame uncertainty / sqrt(frames)).
+    """
+
+    unit_id: str
+    target_ids: tuple[str, ...]
+    t_capture_ns: int
+    seqs: tuple[int, ...]
+    corners_xy_px: F64
+    sigma_xy_px: F64
+    version: int = DATUM_VERSION
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "version": self.version,
+            "unit_id": self.unit_id,
+            "target_ids": list(self.target_ids),
+            "t_capture_ns": int(self.t_capture_ns),
+            "seqs": [int(s) for s in self.seqs],
+            "corners_xy_px": np.asarray(self.corners_xy_px, dtype=np.float64).tolist(),
+            "sigma_xy_px": np.asarray(self.sigma_xy_px, dtype=np.float64).tolist(),
+        }
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), separators=(",", ":"))
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> Datum:
+        try:
+            version = int(d["version"])
+            if version != DATUM_VERSION:
+                raise DatumError(f"datum version {version}, this build reads {DATUM_VERSION}")
+            ids = tuple(str(i) for i in d["target_ids"])
+            c = np.asarray(d["corners_xy_px"], dtype=np.float64)
+            s = np.asarray(d["sigma_xy_px"], dtype=np.float64)
+            seqs = tuple(int(q) for q in d["seqs"])
+            out = cls(str(d["unit_id"]), ids, int(d["t_capture_ns"]), seqs, c, s, version)
+        except DatumError:
+            raise
+        except (KeyError, TypeError, ValueError) as exc:
+            raise DatumError(f"malformed datum: {exc!r}") from None
+        if c.shape != (len(ids), 2, 2) or s.shape != c.shape:
+            raise DatumError(f"datum of unit {out.unit_id}: corners {c.shape} / sigma {s.shape} for {len(ids)} targets")
+        if not (np.all(np.isfinite(c)) and np.all(np.isfinite(s)) and np.all(s >= 0)) or not seqs:
+            raise DatumError(f"datum of unit {out.unit_id}: non-finite corners or uncertainties, or no frames")
+        return out
+
+    def check_unit(self, unit_id: str, target_ids: Sequence[str]) -> None:
+        """Raise :class:`DatumError` unless this datum belongs to ``unit_id`` with exactly ``target_ids``."""
+        if self.unit_id != unit_id or tuple(target_ids) != self.target_ids:
+            raise DatumError(
+                f"datum of unit {self.unit_id} with targets {list(self.target_ids)} does not match unit {unit_id} "
+                f"with targets {list(target_ids)}: re-baseline explicitly to change a unit"
+            )
+
+
+def average_datum(
+    unit_id: str,
+    target_ids: Sequence[str],
+    seqs: Sequence[int],
+    t_capture_ns: Sequence[int],
+    corners_xy_px: Sequence[F64],
+    sigma_xy_px: Sequence[F64],
+) -> Datum:
+    """The datum from ``m`` frames: the mean corners ``(n, 2, 2)`` and the uncertainty of the mean.
+
+    ``sigma`` of the mean is ``rms(sigma_frame) / sqrt(m)`` per coordinate (independent frames); NaN per-frame
+    uncertainties count as 0.05 px (the compensator's default).
+    """
+    c = np.asarray(corners_xy_px, dtype=np.float64)
+    s = np.asarray(sigma_xy_px, dtype=np.float64)
+    s = np.where(np.isfinite(s), s, 0.05)
+    m = c.shape[0]
+    return Datum(
+        unit_id=unit_id,
+        target_ids=tuple(target_ids),
+        t_capture_ns=int(t_capture_ns[0]),
+        seqs=tuple(int(q) for q in seqs),
+        corners_xy_px=c.mean(axis=0),
+        sigma_xy_px=np.sqrt(np.mean(s**2, axis=0) / m),
+    )
+
+
+def write_state(path: str | Path, datums: Mapping[str, Datum]) -> None:
+    """Write all units' datums to ``path`` atomically (temporary file, fsync, rename, fsync of the directory)."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    text = json.dumps({"version": DATUM_VERSION, "units": {u: d.to_dict() for u, d in sorted(datums.items())}})
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", dir=p.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, p)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    dfd = os.open(p.parent, os.O_RDONLY)
+    try:
+        os.fsync(dfd)
+    finally:
+        os.close(dfd)
+
+
+def read_state(path: str | Path) -> dict[str, Datum]:
+    """Read a state file written by :func:`write_state`; a missing file is an empty state."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        return {}
+    except OSError as exc:
+        raise DatumError(f"cannot read datum file {p}: {exc.strerror or exc}") from None
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise DatumError(f"datum file {p} is not valid JSON ({exc})") from None
+    if not isinstance(data, dict) or data.get("version") != DATUM_VERSION or not isinstance(data.get("units"), dict):
+        raise DatumError(f"datum file {p}: expected {{'version': {DATUM_VERSION}, 'units': {{...}}}}")
+    out = {}
+    for unit_id, d in data["units"].items():
+        datum = Datum.from_dict(d)
+        if datum.unit_id != unit_id:
+            raise DatumError(f"datum file {p}: entry {unit_id!r} holds the datum of unit {datum.unit_id!r}")
+        out[unit_id] = datum
+    return out

@@ -1,0 +1,98 @@
+"""Which weakly observed quantities a unit estimates, chosen from the data (METHOD.md §4, "Model selection").
+
+With two references the full pose fixes roll only through the references' short corner segments and the
+translation along the optical axis (``t_z``) only through their separations; a target's own motion along the
+bridge (``d_z``) is seen only through its own corner separation. Each of these is a single quantity ``theta``
+whose noise, propagated to every target, can cost more than ignoring it does (the paper ignores all three).
+
+For one such quantity, in nested linear least squares the estimate with ``theta`` free differs from the one
+with ``theta`` held at 0 by ``a_T theta_hat`` for every target T (``a_T`` its sensitivity), and that difference is
+uncorrelated with the held estimate. So the mean square errors are
+
+    held:      var_held + a_T^2 theta^2
+    estimated: var_held + a_T^2 var(theta_hat)
+
+and holding is better, for every target at once, exactly when ``theta^2 < var(theta_hat)``, i.e. when
+``E[z^2] < 2`` with ``z = theta_hat / sigma(theta_hat)`` (``E[z^2] = theta^2 / var + 1``).
+
+The datum's own noise puts one constant offset ``delta`` (variance ``var_datum``) into every frame's
+``theta_hat``. That offset is noise of the *estimated* model only (holding ``theta`` at the datum's value does not
+see it), so it must not count as signal. :class:`WeakTest` therefore estimates ``theta`` in a frame when
+
+* its variation over the last ``window_frames`` frames exceeds the break-even: ``var_w(theta_hat) > 2 var_frame``
+  (a real, changing motion); or
+* its mean over the window is beyond what the datum's noise explains: ``mean_w^2 > burst_z^2 (var_datum +
+  var_frame / m)`` (a real, lasting offset, e.g. a knocked tripod); or
+* this frame departs from the window mean by more than ``burst_z`` frame sigmas (a sudden real motion).
+
+Otherwise ``theta`` is held at 0, the paper's assumption.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+
+F64 = NDArray[np.float64]
+
+BREAK_EVEN_Z2 = 2.0
+"""Mean ``z^2`` above which estimating a quantity beats holding it at 0 (module docstring)."""
+
+
+class WeakTest:
+    """Running decision for one weakly observed quantity: estimate it (True) or hold it at 0 (False).
+
+    Parameters
+    ----------
+    window_frames : int
+        Frames in the window of the tests (module docstring).
+    burst_z : float
+        Sigmas beyond which an offset or a single frame is estimated at once.
+    """
+
+    def __init__(self, window_frames: int = 300, burst_z: float = 4.0) -> None:
+        n = max(int(window_frames), 2)
+        self.values = np.zeros(n)
+        self.var_frame = np.zeros(n)
+        self.count = 0
+        self.next = 0
+        self.burst_z2 = float(burst_z) ** 2
+        self.last = False
+
+    def update(self, value: float, var_frame: float, var_datum: float = 0.0) -> bool:
+        """Add one frame's estimate and its variances; return whether the quantity is estimated in this frame.
+
+        A non-finite input keeps the previous decision.
+        """
+        if not (math.isfinite(value) and math.isfinite(var_frame) and var_frame > 0):
+            return self.last
+        self.values[self.next] = value
+        self.var_frame[self.next] = var_frame
+        self.next = (self.next + 1) % len(self.values)
+        self.count = min(self.count + 1, len(self.values))
+        v = self.values[: self.count]
+        vf = float(self.var_frame[: self.count].mean())
+        mean = float(v.mean())
+        varying = self.count >= 3 and float(v.var()) > BREAK_EVEN_Z2 * vf
+        offset = mean * mean > self.burst_z2 * (max(var_datum, 0.0) + vf / self.count)
+        sudden = (value - mean) ** 2 > self.burst_z2 * var_frame
+        self.last = bool(varying or offset or sudden)
+        return self.last
+
+    @property
+    def variation_z2(self) -> float:
+        """Variance of the estimates over the window in units of the mean frame variance (0 before 3 frames)."""
+        if self.count < 3:
+            return 0.0
+        return float(self.values[: self.count].var() / self.var_frame[: self.count].mean())
+
+
+def z2(value: F64 | float, variance: F64 | float) -> F64:
+    """``value^2 / variance`` elementwise; NaN where the variance is not positive or not finite."""
+    v = np.asarray(value, dtype=np.float64)
+    var = np.asarray(variance, dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = np.where(np.isfinite(var) & (var > 0), v * v / var, np.nan)
+    return np.asarray(out, dtype=np.float64)
