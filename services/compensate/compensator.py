@@ -584,7 +584,7 @@ class Compensator:
         full = fullpose.estimate_pose_robust(cam, st.points_m[refs_ok], c[refs_ok], sig[refs_ok], R0, t0)
         uflags = self._rejections(st, full, refs_ok, events)
         inconsistent = full.inconsistent or (
-            len(refs_ok) == 2 and full.dof > 0 and full.chi2 > fullpose.chi2_limit(fullpose.OUTLIER_P, full.dof)
+            len(refs_ok) == 2 and self._two_references_disagree(st, full, sig, refs_ok)
         )
         if not full.converged or inconsistent:
             if not st.pose_failed:
@@ -602,15 +602,9 @@ class Compensator:
         est = full
         if held:
             R0, t0 = st.warm.get(held, (np.eye(3), np.zeros(3)))
-            used = full.used
+            pts, obs, sg = st.points_m[refs_ok][full.used], c[refs_ok][full.used], sig[refs_ok][full.used]
             est = fullpose.estimate_pose(
-                cam,
-                st.points_m[refs_ok][used].reshape(-1, 3),
-                c[refs_ok][used].reshape(-1, 2),
-                sig[refs_ok][used].reshape(-1, 2),
-                R0,
-                t0,
-                held=held,
+                cam, pts.reshape(-1, 3), obs.reshape(-1, 2), sg.reshape(-1, 2), R0, t0, held=held
             )
             est.used, est.rejected = full.used, full.rejected
             if not est.converged:
@@ -621,6 +615,19 @@ class Compensator:
         if fullpose.TZ not in held:
             uflags |= int(DispFlag.TZ_ESTIMATED)
         return est, uflags
+
+    @staticmethod
+    def _two_references_disagree(st: _UnitState, full: fullpose.PoseEstimate, sig: F64, refs_ok: list[int]) -> bool:
+        """Chi-square test of the two redundant degrees of freedom of a two-reference 6-DoF pose.
+
+        The residual holds the datum's corner noise as well as the frame's; the chi-square of the fit (weighted by
+        the frame's uncertainties only) is scaled by ``mean(sigma_frame^2) / mean(sigma_frame^2 + sigma_datum^2)``.
+        """
+        if full.dof <= 0:
+            return False
+        s2 = float(np.mean(sig[refs_ok] ** 2))
+        scale = s2 / (s2 + float(np.mean(st.sigma_ref[refs_ok] ** 2)))
+        return full.chi2 * scale > fullpose.chi2_limit(fullpose.OUTLIER_P, full.dof)
 
     def _held_components(self, st: _UnitState, full: fullpose.PoseEstimate) -> tuple[int, ...]:
         """Pose components held at 0 in this frame (``weak_components``; METHOD.md §4 model selection)."""

@@ -19,8 +19,9 @@ The datum's own noise puts one constant offset ``delta`` (variance ``var_datum``
 ``theta_hat``. That offset is noise of the *estimated* model only (holding ``theta`` at the datum's value does not
 see it), so it must not count as signal. :class:`WeakTest` therefore estimates ``theta`` in a frame when
 
-* its variation over the last ``window_frames`` frames exceeds the break-even: ``var_w(theta_hat) > 2 var_frame``
-  (a real, changing motion); or
+* its variation over the last ``window_frames`` frames (at least :data:`MIN_FRAMES`) exceeds the break-even
+  with a margin for the scatter of a sample variance: ``var_w(theta_hat) > 2 var_frame (1 + 3 sqrt(2 / m))`` (a
+  real, changing motion); or
 * its mean over the window is beyond what the datum's noise explains: ``mean_w^2 > burst_z^2 (var_datum +
   var_frame / m)`` (a real, lasting offset, e.g. a knocked tripod); or
 * this frame departs from the window mean by more than ``burst_z`` frame sigmas (a sudden real motion).
@@ -39,6 +40,10 @@ F64 = NDArray[np.float64]
 
 BREAK_EVEN_Z2 = 2.0
 """Mean ``z^2`` above which estimating a quantity beats holding it at 0 (module docstring)."""
+
+
+MIN_FRAMES = 20
+"""Frames before the variation test can decide (until then only an offset or a sudden frame beyond ``burst_z``)."""
 
 
 class WeakTest:
@@ -75,7 +80,10 @@ class WeakTest:
         v = self.values[: self.count]
         vf = float(self.var_frame[: self.count].mean())
         mean = float(v.mean())
-        varying = self.count >= 3 and float(v.var()) > BREAK_EVEN_Z2 * vf
+        # the sample variance of m values scatters by sqrt(2 / m): a margin of 3 of those keeps noise held
+        varying = self.count >= MIN_FRAMES and float(v.var()) > BREAK_EVEN_Z2 * vf * (
+            1.0 + 3.0 * math.sqrt(2.0 / self.count)
+        )
         offset = mean * mean > self.burst_z2 * (max(var_datum, 0.0) + vf / self.count)
         sudden = (value - mean) ** 2 > self.burst_z2 * var_frame
         self.last = bool(varying or offset or sudden)
