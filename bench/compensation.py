@@ -66,7 +66,7 @@ def run_series(
     site: SiteConfig,
     corners: dict[str, np.ndarray],
     truth_mm: dict[str, np.ndarray],
-    sigma_px: float = 0.01,
+    sigma_px: float = 1e-3,
     out_of_plane: bool = True,
     out_of_plane_window_s: float | None = None,
     t_ns: np.ndarray | None = None,
