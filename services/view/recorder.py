@@ -1,4 +1,5 @@
-"""Live rerun view of one camera: thumbnails with corner overlays, displacement series, camera motion, events.
+"""Rerun inspection view of one or more cameras: per-target crops with the fit drawn on them, fit quality and
+displacement series, camera motion, the chosen method, events; thumbnails with corner overlays.
 
 Pure rerun-sdk 0.41 (no Zenoh; ``service.py`` feeds it from the bus). Rerun is a best-effort side channel
 (DESIGN.md rule 11, note §4 and rules 19-20):
@@ -34,16 +35,27 @@ import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Self
+from typing import Any, Self
 
 import numpy as np
 import rerun as rr
 from numpy.typing import NDArray
 
 from bridgecam.view import paths
-from bridgecam.view.blueprint import default_blueprint
+from bridgecam.view.blueprint import CameraSpec, default_blueprint
+from bridgecam.view.crops import Crop, overlay
+from bridgecam.view.paths import QUALITY_FIELDS, CameraPaths
 
-__all__ = ["SinkSpec", "ViewInputError", "ViewRecorder", "ViewSinkError", "parse_sink"]
+__all__ = [
+    "CHOSEN_METHOD_KEYS",
+    "SinkSpec",
+    "ViewInputError",
+    "ViewRecorder",
+    "ViewSinkError",
+    "chosen_method",
+    "parse_sink",
+    "quality_of",
+]
 
 log = logging.getLogger(__name__)
 
@@ -71,6 +83,15 @@ _MEASURING_RGB = [
 _REFERENCE_RGB = [(120, 120, 120), (90, 110, 140), (150, 150, 170), (70, 80, 90)]
 _DOUBTFUL_RGB = (255, 210, 0)
 _DOUBTFUL_CLASS_OFFSET = 1000
+_WINDOW_RGB = (0, 220, 255)
+_QUALITY_RGB: dict[str, tuple[tuple[int, int, int], tuple[int, int, int]]] = {
+    "sigma_px": ((31, 119, 180), (174, 199, 232)),
+    "blur_px": ((255, 127, 14), (255, 187, 120)),
+    "contrast_dn": ((44, 160, 44), (152, 223, 138)),
+    "residual_dn": ((214, 39, 40), (255, 152, 150)),
+}
+CHOSEN_METHOD_KEYS = ("chosen_method", "chosen_model")
+"""Per-record fields that name the method chosen for a displacement record, looked up before ``method``."""
 _EVENT_RGB = {"alarm": (230, 40, 40), "error": (230, 40, 40), "warning": (240, 170, 0)}
 
 
@@ -188,14 +209,69 @@ class _SeriesBuffer:
         return sent
 
 
+def chosen_method(row: Mapping[str, object]) -> str:
+    """The method chosen for one displacement record: a per-record choice field when the record has one
+    (:data:`CHOSEN_METHOD_KEYS`, e.g. a model-selection result), else its ``method`` column."""
+    for key in CHOSEN_METHOD_KEYS:
+        v = row.get(key)
+        if v:
+            return str(v)
+    return str(row["method"])
+
+
+class _Camera:
+    """Per-camera state of the recorder (paths, colours, annotation classes, primary method and unit)."""
+
+    def __init__(
+        self,
+        bridge: str,
+        camera: str,
+        targets: Sequence[tuple[str, str]],
+        units: Sequence[str] | None,
+        method: str | None,
+        half_window_px: int | None,
+    ) -> None:
+        self.paths = CameraPaths(bridge, camera)
+        self.bridge, self.camera = bridge, camera
+        self.targets = [(str(t), str(r)) for t, r in targets]
+        self.units = list(units or [])
+        self.method = method
+        self.half_window_px = half_window_px
+        self.primary_unit: dict[str, str] = {}
+        self.chosen: dict[str, str] = {}  # unit -> last chosen method logged
+        self.colors = _assign_colors(self.targets)
+        self.class_ids = {tid: k for k, (tid, _) in enumerate(self.targets)}
+
+    def color(self, target_id: str) -> tuple[int, int, int]:
+        if target_id not in self.colors:  # a target the site did not list: still shown
+            self.colors[target_id] = _MEASURING_RGB[len(self.colors) % len(_MEASURING_RGB)]
+        return self.colors[target_id]
+
+    def spec(self) -> CameraSpec:
+        return CameraSpec(self.bridge, self.camera, [t for t, _ in self.targets], self.units)
+
+
+def _assign_colors(targets: Sequence[tuple[str, str]]) -> dict[str, tuple[int, int, int]]:
+    colors: dict[str, tuple[int, int, int]] = {}
+    n_ref = n_meas = 0
+    for tid, role in targets:
+        if role == "reference":
+            colors[tid] = _REFERENCE_RGB[n_ref % len(_REFERENCE_RGB)]
+            n_ref += 1
+        else:
+            colors[tid] = _MEASURING_RGB[n_meas % len(_MEASURING_RGB)]
+            n_meas += 1
+    return colors
+
+
 class ViewRecorder:
-    """Write one camera's live view to a rerun sink.
+    """Write the inspection view of one or more cameras to a rerun sink (one recording).
 
     Parameters
     ----------
     bridge, camera
-        Site ids, shown in the static ``site`` document and used as the rerun recording id
-        (``<bridge>/<camera>``) so several processes logging the same camera share one recording.
+        Site ids of the first camera. Every camera's entities live under ``bridge/<b>/camera/<c>``
+        (:class:`~bridgecam.view.paths.CameraPaths`); add more cameras with :meth:`add_camera`.
     targets
         ``(target_id, role)`` pairs in site order; role is ``reference`` or ``measuring``.
     sink
@@ -214,8 +290,8 @@ class ViewRecorder:
     units
         Measuring-unit ids, for the camera-motion views of the default blueprint (optional).
     method
-        The primary compensation method whose corrected series go to ``targets/<tid>/corrected``; None: the
-        first method seen. Other methods go to ``targets/<tid>/alt/<method>``.
+        The primary compensation method whose corrected series go to ``…/target/<tid>/corrected``; None: the
+        first method seen. Other methods go to ``…/target/<tid>/alt/<method>``.
     series_batch_frames, series_max_latency_s, max_pending_rows
         Series batching (see the module docstring): send after this many frames or seconds, whichever comes
         first. Defaults: 30 frames / 0.5 s for live sinks, 300 frames / 10 s for ``rrd`` (each
@@ -228,6 +304,12 @@ class ViewRecorder:
         Upper bound on :meth:`flush` / :meth:`close` waiting for the sink.
     site_info
         Extra ``key: value`` lines for the static ``site`` document (e.g. camera model, location).
+    recording_id
+        Rerun recording id; default ``<bridge>/<camera>`` (several processes logging the same camera share one
+        recording). A replay of a whole bridge uses ``<bridge>``.
+    half_window_px
+        The site's ``detect.half_window_px`` (corner-fit window half-size) when configured; None: detect's
+        automatic size from the corner spacing (:func:`bridgecam.view.crops.corner_half_window_px`).
 
     Raises
     ------
@@ -256,6 +338,8 @@ class ViewRecorder:
         flush_timeout_s: float = 2.0,
         viewer_memory_limit: str = "2GiB",
         site_info: Mapping[str, str] | None = None,
+        recording_id: str | None = None,
+        half_window_px: int | None = None,
     ) -> None:
         self.spec = parse_sink(sink)
         to_file = self.spec.kind == "rrd"
@@ -265,9 +349,7 @@ class ViewRecorder:
             raise ValueError("series_batch_frames and max_pending_rows must be >= 1, series_max_latency_s > 0")
         self.bridge = bridge
         self.camera = camera
-        self.targets = [(str(t), str(r)) for t, r in targets]
-        self._method = method
-        self._primary_unit: dict[str, str] = {}
+        self._cams: dict[tuple[str, str], _Camera] = {}
         self._styled: set[str] = set()
         self._lock = threading.Lock()
         self._closed = False
@@ -275,18 +357,58 @@ class ViewRecorder:
         self.flush_timeout_s = flush_timeout_s
         self.uri: str | None = None  # gRPC URL of a served sink (web, serve, spawn), for logs and tests
         self.rows_sent = 0
-        self._colors = self._assign_colors()
-        self._class_ids = {tid: k for k, (tid, _) in enumerate(self.targets)}
-
+        self.crops_logged = 0
         if window_s == "auto":
-            window: float | None = None if self.spec.kind == "rrd" else 120.0
+            self._window: float | None = None if self.spec.kind == "rrd" else 120.0
         else:
-            window = None if window_s is None else float(window_s)
-        self.blueprint = default_blueprint([t for t, _ in self.targets], units, window_s=window)
-        self.rec = rr.RecordingStream(application_id, recording_id=f"{bridge}/{camera}")
+            self._window = None if window_s is None else float(window_s)
+        first = _Camera(bridge, camera, targets, units, method, half_window_px)
+        self._cams[(bridge, camera)] = first
+        self.blueprint = default_blueprint([first.spec()], window_s=self._window)
+        self.rec = rr.RecordingStream(application_id, recording_id=recording_id or f"{bridge}/{camera}")
         self._open_sink(server_memory_limit, web_port, grpc_port, open_browser, viewer_memory_limit)
-        self._log_static(site_info or {})
+        self._log_static(first, site_info or {})
         log.info("rerun view %s/%s -> %s%s", bridge, camera, self.spec.kind, f" ({self.uri})" if self.uri else "")
+
+    @property
+    def targets(self) -> list[tuple[str, str]]:
+        """The first camera's targets."""
+        return self._cams[(self.bridge, self.camera)].targets
+
+    def paths_of(self, bridge: str | None = None, camera: str | None = None) -> CameraPaths:
+        """Entity paths of a camera (default: the first one)."""
+        return self._cam(bridge, camera).paths
+
+    def add_camera(
+        self,
+        bridge: str,
+        camera: str,
+        targets: Sequence[tuple[str, str]],
+        *,
+        units: Sequence[str] | None = None,
+        method: str | None = None,
+        site_info: Mapping[str, str] | None = None,
+        half_window_px: int | None = None,
+    ) -> None:
+        """Add another camera (of this or another bridge) to the recording and re-send the default blueprint,
+        which then has one tab per camera."""
+        key = (bridge, camera)
+        if key in self._cams:
+            return
+        cam = _Camera(bridge, camera, targets, units, method, half_window_px)
+        self._cams[key] = cam
+        self.blueprint = default_blueprint([c.spec() for c in self._cams.values()], window_s=self._window)
+        with self._lock:
+            self._check_open()
+            self.rec.send_blueprint(self.blueprint, make_active=False, make_default=True)
+        self._log_static(cam, site_info or {})
+
+    def _cam(self, bridge: str | None, camera: str | None) -> _Camera:
+        key = (bridge or self.bridge, camera or self.camera)
+        try:
+            return self._cams[key]
+        except KeyError:
+            raise ViewInputError(f"camera {key[0]}/{key[1]} was not added to the view (add_camera)") from None
 
     # ------------------------------------------------------------------ setup
     def _open_sink(
@@ -323,52 +445,48 @@ class ViewRecorder:
         else:  # pragma: no cover - parse_sink rejects everything else
             raise ViewSinkError(spec.kind)
 
-    def _assign_colors(self) -> dict[str, tuple[int, int, int]]:
-        colors: dict[str, tuple[int, int, int]] = {}
-        n_ref = n_meas = 0
-        for tid, role in self.targets:
-            if role == "reference":
-                colors[tid] = _REFERENCE_RGB[n_ref % len(_REFERENCE_RGB)]
-                n_ref += 1
-            else:
-                colors[tid] = _MEASURING_RGB[n_meas % len(_MEASURING_RGB)]
-                n_meas += 1
-        return colors
-
-    def _color(self, target_id: str) -> tuple[int, int, int]:
-        if target_id not in self._colors:  # a target the site did not list: still shown
-            self._colors[target_id] = _MEASURING_RGB[len(self._colors) % len(_MEASURING_RGB)]
-        return self._colors[target_id]
-
-    def _log_static(self, site_info: Mapping[str, str]) -> None:
-        lines = [f"# {self.bridge} / {self.camera}", ""]
+    def _log_static(self, cam: _Camera, site_info: Mapping[str, str]) -> None:
+        lines = [f"# {cam.bridge} / {cam.camera}", ""]
         lines += [f"- **{k}**: {v}" for k, v in site_info.items()]
-        lines += ["", "| target | role |", "|---|---|"] + [f"| {t} | {r} |" for t, r in self.targets]
+        lines += ["", "| target | role |", "|---|---|"] + [f"| {t} | {r} |" for t, r in cam.targets]
+        p = cam.paths
         with self._lock:
-            self.rec.log(paths.SITE, rr.TextDocument("\n".join(lines), media_type=rr.MediaType.MARKDOWN), static=True)
-            self._log_annotations()
+            self.rec.log(p.site, rr.TextDocument("\n".join(lines), media_type=rr.MediaType.MARKDOWN), static=True)
+            self._log_annotations(cam)
             self.rec.log(
-                paths.CORNERS, rr.Points2D.from_fields(radii=rr.Radius.ui_points(4.0), show_labels=True), static=True
+                p.corners, rr.Points2D.from_fields(radii=rr.Radius.ui_points(4.0), show_labels=True), static=True
             )
-            for tid, _ in self.targets:
-                for kind in ("raw", "corrected"):
-                    for axis in ("dx_mm", "dy_mm"):
-                        self._style(paths.target_series(tid, kind, axis), tid, f"{tid} {kind} {axis}", kind == "raw")
+            for tid, _ in cam.targets:
+                self._style_target(cam, tid)
 
-    def _class_id(self, target_id: str) -> int:
-        """Annotation class of a target (its index); a target the site did not list gets a new class."""
-        if target_id not in self._class_ids:  # caller holds the lock
-            self._class_ids[target_id] = len(self._class_ids)
-            self._log_annotations()
-        return self._class_ids[target_id]
+    def _style_target(self, cam: _Camera, tid: str) -> None:
+        """Static styles of a target's series and crop overlay (caller holds the lock)."""
+        p = cam.paths
+        if p.crop(tid) in self._styled:
+            return
+        self._styled.add(p.crop(tid))
+        for kind in ("raw", "corrected"):
+            for axis in ("dx_mm", "dy_mm"):
+                self._style(p.target_series(tid, kind, axis), cam.color(tid), f"{tid} {kind} {axis}", kind == "raw")
+        for field in QUALITY_FIELDS:
+            for k in (0, 1):
+                self._style(p.quality_series(tid, field, k), _QUALITY_RGB[field][k], f"{field} c{k}")
+        crop = p.crop(tid)
+        self.rec.log(
+            f"{crop}/corners",
+            rr.Points2D.from_fields(radii=rr.Radius.ui_points(5.0), show_labels=True),
+            static=True,
+        )
+        self.rec.log(f"{crop}/edges", rr.LineStrips2D.from_fields(radii=rr.Radius.ui_points(1.0)), static=True)
+        self.rec.log(f"{crop}/windows", rr.Boxes2D.from_fields(radii=rr.Radius.ui_points(1.0)), static=True)
 
-    def _log_annotations(self) -> None:
-        """Static annotation context at ``camera/image``: one class per target (and a yellow 'doubtful' twin),
-        keypoints 0/1 = left/right corner joined by a line (caller holds the lock)."""
+    def _log_annotations(self, cam: _Camera) -> None:
+        """Static annotation context at the camera's ``image``: one class per target (and a yellow 'doubtful'
+        twin), keypoints 0/1 = left/right corner joined by a line (caller holds the lock)."""
         classes = []
-        for tid, cid in self._class_ids.items():
+        for tid, cid in cam.class_ids.items():
             for offset, label, color in (
-                (0, tid, self._color(tid)),
+                (0, tid, cam.color(tid)),
                 (_DOUBTFUL_CLASS_OFFSET, f"{tid}?", _DOUBTFUL_RGB),
             ):
                 classes.append(
@@ -378,16 +496,23 @@ class ViewRecorder:
                         keypoint_connections=[(0, 1)],
                     )
                 )
-        self.rec.log(paths.IMAGE, rr.AnnotationContext(classes), static=True)
+        self.rec.log(cam.paths.image, rr.AnnotationContext(classes), static=True)
 
-    def _style(self, path: str, target_id: str | None, name: str, thin: bool = False) -> None:
+    def _class_id(self, cam: _Camera, target_id: str) -> int:
+        """Annotation class of a target (its index); a target the site did not list gets a new class."""
+        if target_id not in cam.class_ids:  # caller holds the lock
+            cam.class_ids[target_id] = len(cam.class_ids)
+            self._log_annotations(cam)
+        return cam.class_ids[target_id]
+
+    def _style(self, path: str, color: tuple[int, int, int] | None, name: str, thin: bool = False) -> None:
         """Log the static SeriesLines style of a series once (caller holds the lock)."""
         if path in self._styled:
             return
         self._styled.add(path)
         kwargs: dict[str, object] = {"names": name, "widths": 1.0 if thin else 2.0}
-        if target_id is not None:
-            kwargs["colors"] = [self._color(target_id)]
+        if color is not None:
+            kwargs["colors"] = [color]
         self.rec.log(path, rr.SeriesLines(**kwargs), static=True)  # type: ignore[arg-type]
 
     def _set_frame_time(self, seq: int, t_capture_ns: int) -> None:
@@ -409,9 +534,18 @@ class ViewRecorder:
 
     # ------------------------------------------------------------------ data
     def log_thumbnail(
-        self, seq: int, t_capture_ns: int, jpeg: bytes, full_width: int, full_height: int, scale: float
+        self,
+        seq: int,
+        t_capture_ns: int,
+        jpeg: bytes,
+        full_width: int,
+        full_height: int,
+        scale: float,
+        *,
+        bridge: str | None = None,
+        camera: str | None = None,
     ) -> None:
-        """Log a JPEG thumbnail of the whole frame at ``camera/image``.
+        """Log a JPEG thumbnail of the whole frame at the camera's ``image``.
 
         ``full_width`` x ``full_height`` is the full frame in px and ``scale`` the thumbnail / full size ratio;
         both are logged next to the image (``AnyValues``) so overlays can be mapped back to full-frame px.
@@ -426,11 +560,12 @@ class ViewRecorder:
             raise ViewInputError("thumbnail is not a JPEG (missing FFD8 start-of-image marker)")
         if not (0.0 < scale <= 1.0):
             raise ViewInputError(f"thumbnail scale must be in (0, 1], got {scale}")
+        cam = self._cam(bridge, camera)
         with self._lock:
             self._check_open()
             self._set_frame_time(seq, t_capture_ns)
             self.rec.log(
-                paths.IMAGE,
+                cam.paths.image,
                 rr.EncodedImage(contents=data, media_type="image/jpeg"),
                 rr.AnyValues(
                     full_width_px=int(full_width), full_height_px=int(full_height), thumbnail_scale=float(scale)
@@ -445,8 +580,12 @@ class ViewRecorder:
         corners: Mapping[str, NDArray[np.float64]],
         status: Mapping[str, str],
         scale: float,
+        *,
+        quality: Mapping[str, Mapping[str, NDArray[np.float64]]] | None = None,
+        bridge: str | None = None,
+        camera: str | None = None,
     ) -> None:
-        """Log the corner overlay at ``camera/image/corners`` (thumbnail pixel space).
+        """Log the corner overlay on the thumbnail and buffer the per-corner fit-quality series.
 
         Parameters
         ----------
@@ -454,11 +593,16 @@ class ViewRecorder:
             target id -> (2, 2) full-frame px, row 0 the left corner (bridgecam.schemas.types.TargetObservation).
         status
             target id -> status name (TargetStatus names, any case; a target missing here counts as ``ok``).
-            Only ``ok`` and ``doubtful`` targets with finite corners are drawn; doubtful ones in yellow. Lost targets are not drawn, and a frame
-            without drawable targets clears the overlay (never an old position).
+            Only ``ok`` and ``doubtful`` targets with finite corners are drawn; doubtful ones in yellow. Lost
+            targets are not drawn, and a frame without drawable targets clears the overlay (never an old
+            position).
         scale
             Thumbnail / full-frame size ratio.
+        quality
+            target id -> ``{"sigma_px", "blur_px", "contrast_dn", "residual_dn"}`` -> (2,) per corner
+            (:func:`quality_of`); logged as ``…/target/<t>/fit/<field>/c0|c1`` (NaN kept as a gap).
         """
+        cam = self._cam(bridge, camera)
         with self._lock:
             self._check_open()
             pos: list[NDArray[np.float64]] = []
@@ -471,34 +615,101 @@ class ViewRecorder:
                 if st not in _DRAWN_STATUSES or not np.all(np.isfinite(arr)):
                     continue
                 pos.append((arr + 0.5) * float(scale))
-                class_ids.append(self._class_id(tid) + (_DOUBTFUL_CLASS_OFFSET if st == "doubtful" else 0))
+                class_ids.append(self._class_id(cam, tid) + (_DOUBTFUL_CLASS_OFFSET if st == "doubtful" else 0))
             positions = np.concatenate(pos) if pos else np.zeros((0, 2))
             self._set_frame_time(seq, t_capture_ns)
             # Label and colour come from the static annotation context (class = target, keypoint = L/R),
             # so a frame costs positions + two small ids per corner.
             self.rec.log(
-                paths.CORNERS,
+                cam.paths.corners,
                 rr.Points2D(
                     positions,
                     class_ids=np.repeat(np.asarray(class_ids, dtype=np.uint16), 2),
                     keypoint_ids=np.tile(np.array([0, 1], dtype=np.uint16), len(class_ids)),
                 ),
             )
+            for tid, fields in (quality or {}).items():
+                self._style_target(cam, tid)
+                for field in QUALITY_FIELDS:
+                    vals = np.asarray(fields.get(field, (math.nan, math.nan)), dtype=np.float64).reshape(-1)
+                    if vals.shape != (2,):
+                        raise ViewInputError(f"quality {field!r} of {tid!r} must have two values, got {vals.shape}")
+                    for k in (0, 1):
+                        self._buffer.add(cam.paths.quality_series(tid, field, k), seq, t_capture_ns, float(vals[k]))
             self._maybe_drain()
 
-    def log_displacements(self, seq: int, t_capture_ns: int, rows: Sequence[Mapping[str, object]]) -> None:
+    def log_crop(
+        self,
+        crop: Crop,
+        corners_xy_px: NDArray[np.float64] | None,
+        status: str = "ok",
+        *,
+        bridge: str | None = None,
+        camera: str | None = None,
+    ) -> None:
+        """Log a target's crop (lossless ``Image``) with its fitted corners, edge line and corner-fit windows.
+
+        ``corners_xy_px``: the corners fitted on this frame (full-frame px) or None. Only ``ok`` / ``doubtful``
+        targets get an overlay (doubtful in yellow); otherwise the overlay is cleared, never held.
+        """
+        px = np.asarray(crop.pixels)
+        if px.ndim not in (2, 3) or px.size == 0 or px.dtype not in (np.uint8, np.uint16):
+            raise ViewInputError(f"crop of {crop.target_id!r} must be a non-empty uint8/uint16 image, got {px.dtype}")
+        cam = self._cam(bridge, camera)
+        st = str(status).lower()
+        ov = overlay(crop, corners_xy_px, cam.half_window_px) if corners_xy_px is not None else None
+        if st not in _DRAWN_STATUSES:
+            ov = None
+        base = cam.paths.crop(crop.target_id)
+        with self._lock:
+            self._check_open()
+            self._style_target(cam, crop.target_id)
+            self._set_frame_time(crop.seq, crop.t_capture_ns)
+            self.rec.log(base, rr.Image(px), rr.AnyValues(x0_px=int(crop.x0), y0_px=int(crop.y0), status=st))
+            color = _DOUBTFUL_RGB if st == "doubtful" else cam.color(crop.target_id)
+            if ov is None:
+                self.rec.log(f"{base}/corners", rr.Points2D(np.zeros((0, 2))))
+                self.rec.log(f"{base}/edges", rr.LineStrips2D([]))
+                self.rec.log(f"{base}/windows", rr.Boxes2D(mins=np.zeros((0, 2)), sizes=np.zeros((0, 2))))
+            else:
+                self.rec.log(f"{base}/corners", rr.Points2D(ov.corners_xy, labels=["L", "R"], colors=[color, color]))
+                self.rec.log(f"{base}/edges", rr.LineStrips2D([ov.edge_xy], colors=[color]))
+                self.rec.log(
+                    f"{base}/windows",
+                    rr.Boxes2D(
+                        mins=ov.window_mins_xy,
+                        sizes=np.full((2, 2), ov.window_size_px),
+                        colors=[_WINDOW_RGB, _WINDOW_RGB],
+                    ),
+                )
+            self.crops_logged += 1
+            self._maybe_drain()
+
+    def log_displacements(
+        self,
+        seq: int,
+        t_capture_ns: int,
+        rows: Sequence[Mapping[str, object]],
+        *,
+        bridge: str | None = None,
+        camera: str | None = None,
+    ) -> None:
         """Buffer one frame's displacement rows (Displacement fields) as raw and corrected series.
 
         Each row needs ``target_id, unit_id, method, raw_dx_mm, raw_dy_mm, dx_mm, dy_mm`` (``dz_mm`` optional).
-        The primary method's rows of a target's first unit go to ``targets/<tid>/raw|corrected/<axis>``;
-        other methods to ``targets/<tid>/alt/<method>/corrected/<axis>``; a second unit of the same target to
-        ``targets/<tid>/units/<unit>/<method>/…``. NaN (or None) values are kept as NaN: a gap, not a value.
+        The primary method's rows of a target's first unit go to ``…/target/<tid>/raw|corrected/<axis>``;
+        other methods to ``…/target/<tid>/alt/<method>/corrected/<axis>``; a second unit of the same target to
+        ``…/target/<tid>/units/<unit>/<method>/…``. NaN (or None) values are kept as NaN: a gap, not a value.
+        The method chosen for each unit's records (:func:`chosen_method`) goes to ``…/unit/<u>/method`` as a
+        text log line whenever it changes.
 
         Raises
         ------
         ViewInputError
             A row lacks a required key.
         """
+        cam = self._cam(bridge, camera)
+        p = cam.paths
         with self._lock:
             self._check_open()
             for row in rows:
@@ -506,34 +717,55 @@ class ViewRecorder:
                     tid, unit, method = str(row["target_id"]), str(row["unit_id"]), str(row["method"])
                 except KeyError as exc:
                     raise ViewInputError(f"displacement row has no {exc.args[0]!r}") from None
-                if self._method is None:
-                    self._method = method
-                first_unit = self._primary_unit.setdefault(tid, unit)
+                if cam.method is None:
+                    cam.method = method
+                first_unit = cam.primary_unit.setdefault(tid, unit)
                 kinds: tuple[str, ...]
                 if unit != first_unit:
                     kinds, alt_method, alt_unit = ("corrected",), method, unit
-                elif method != self._method:
+                elif method != cam.method:
                     kinds, alt_method, alt_unit = ("corrected",), method, None
                 else:
                     kinds, alt_method, alt_unit = ("raw", "corrected"), None, None
+                if method == cam.method:
+                    self._log_chosen(cam, seq, t_capture_ns, unit, chosen_method(row))
                 axes = ("dx_mm", "dy_mm", "dz_mm") if "dz_mm" in row else ("dx_mm", "dy_mm")
                 for kind in kinds:
                     for axis in axes:
                         if kind == "raw" and axis == "dz_mm":
                             continue
                         value = _f(row, f"raw_{axis}" if kind == "raw" else axis)
-                        path = paths.target_series(tid, kind, axis, method=alt_method, unit=alt_unit)
+                        path = p.target_series(tid, kind, axis, method=alt_method, unit=alt_unit)
                         label = " ".join(x for x in (tid, alt_unit, alt_method, kind, axis) if x)
-                        self._style(path, tid, label, thin=kind == "raw")
+                        self._style(path, cam.color(tid), label, thin=kind == "raw")
                         self._buffer.add(path, seq, t_capture_ns, value)
             self._maybe_drain()
 
-    def log_motion(self, seq: int, t_capture_ns: int, rows: Sequence[Mapping[str, object]]) -> None:
-        """Buffer one frame's camera-motion rows (CameraMotion fields) under ``camera_motion/<unit>/…``.
+    def _log_chosen(self, cam: _Camera, seq: int, t_capture_ns: int, unit: str, method: str) -> None:
+        """A text line on ``…/unit/<u>/method`` when the unit's chosen method changes (caller holds the lock)."""
+        if cam.chosen.get(unit) == method:
+            return
+        previous = cam.chosen.get(unit)
+        cam.chosen[unit] = method
+        self._set_frame_time(seq, t_capture_ns)
+        text = f"{unit}: {method}" if previous is None else f"{unit}: {previous} -> {method}"
+        self.rec.log(cam.paths.method_log(unit), rr.TextLog(text, level=rr.TextLogLevel.INFO))
+
+    def log_motion(
+        self,
+        seq: int,
+        t_capture_ns: int,
+        rows: Sequence[Mapping[str, object]],
+        *,
+        bridge: str | None = None,
+        camera: str | None = None,
+    ) -> None:
+        """Buffer one frame's camera-motion rows (CameraMotion fields) under ``…/unit/<u>/motion/…``.
 
         Each row needs ``unit_id`` and ``method``; every CameraMotion float field present is logged (grouped
         as translation, rotation, paper K terms and fit quality, see :data:`paths.MOTION_FIELDS`).
         """
+        cam = self._cam(bridge, camera)
         with self._lock:
             self._check_open()
             for row in rows:
@@ -541,25 +773,34 @@ class ViewRecorder:
                     unit, method = str(row["unit_id"]), str(row["method"])
                 except KeyError as exc:
                     raise ViewInputError(f"motion row has no {exc.args[0]!r}") from None
-                if self._method is None:
-                    self._method = method
-                alt = None if method == self._method else method
+                if cam.method is None:
+                    cam.method = method
+                alt = None if method == cam.method else method
                 for field in paths.MOTION_FIELDS:
                     if field not in row:
                         continue
-                    path = paths.motion_series(unit, field, alt)
+                    path = cam.paths.motion_series(unit, field, alt)
                     self._style(path, None, " ".join(x for x in (unit, alt, field) if x))
                     self._buffer.add(path, seq, t_capture_ns, _f(row, field))
             self._maybe_drain()
 
     def log_event(
-        self, t_ns: int, kind: str, severity: str, subject: str, message: str, *, seq: int | None = None
+        self,
+        t_ns: int,
+        kind: str,
+        severity: str,
+        subject: str,
+        message: str,
+        *,
+        seq: int | None = None,
+        bridge: str | None = None,
+        camera: str | None = None,
     ) -> None:
-        """Log one event (alarm, lost target, degenerate unit, haze, …) to ``events`` as a TextLog.
+        """Log one event (alarm, lost target, degenerate unit, haze, …) to the camera's ``events`` TextLog.
 
         ``severity`` is info | warning | alarm | error (also debug, critical); alarms show as ERROR level.
-        The event sits on the capture-time timeline at ``t_ns`` and, when ``seq`` is given (>= 0), on the
-        frame timeline too.
+        The event sits on the capture-time timeline at ``t_ns`` (the series' timeline, so selecting it moves
+        the cursor of every plot) and, when ``seq`` is given (>= 0), on the frame timeline too.
 
         Raises
         ------
@@ -569,6 +810,7 @@ class ViewRecorder:
         sev = severity.lower()
         if sev not in _LEVELS:
             raise ViewInputError(f"unknown event severity {severity!r}; expected one of {sorted(_LEVELS)}")
+        cam = self._cam(bridge, camera)
         text = f"[{kind}] {subject}: {message}" if subject else f"[{kind}] {message}"
         with self._lock:
             self._check_open()
@@ -576,7 +818,65 @@ class ViewRecorder:
             if seq is not None and seq >= 0:
                 self.rec.set_time(paths.TIMELINE_FRAME, sequence=int(seq))
             self.rec.set_time(paths.TIMELINE_CAPTURE, timestamp=_ts(t_ns))
-            self.rec.log(paths.EVENTS, rr.TextLog(text, level=_LEVELS[sev], color=_EVENT_RGB.get(sev)))
+            self.rec.log(cam.paths.events, rr.TextLog(text, level=_LEVELS[sev], color=_EVENT_RGB.get(sev)))
+
+    def send_series(
+        self, path: str, seq: NDArray[np.int64], t_capture_ns: NDArray[np.int64], values: NDArray[Any]
+    ) -> int:
+        """Send one series' columns at once (the replay path: arrays straight from Parquet batches).
+
+        NaN is kept; returns the number of rows sent. The caller styles the series (see :meth:`style_series`).
+        """
+        s = np.asarray(seq, dtype=np.int64)
+        if s.size == 0:
+            return 0
+        with self._lock:
+            self._check_open()
+            self.rec.send_columns(
+                path,
+                indexes=[
+                    rr.TimeColumn(paths.TIMELINE_FRAME, sequence=s),
+                    rr.TimeColumn(
+                        paths.TIMELINE_CAPTURE, timestamp=np.asarray(t_capture_ns, np.int64).astype("datetime64[ns]")
+                    ),
+                ],
+                columns=rr.Scalars.columns(scalars=np.asarray(values, dtype=np.float64)),
+            )
+            self.rows_sent += int(s.size)
+        return int(s.size)
+
+    def style_series(
+        self,
+        path: str,
+        name: str,
+        *,
+        target_id: str | None = None,
+        thin: bool = False,
+        bridge: str | None = None,
+        camera: str | None = None,
+    ) -> None:
+        """Static name and colour of a series sent with :meth:`send_series` (once per path)."""
+        cam = self._cam(bridge, camera)
+        with self._lock:
+            if target_id is not None:
+                self._style_target(cam, target_id)
+            self._style(path, cam.color(target_id) if target_id is not None else None, name, thin)
+
+    def log_chosen_method(
+        self,
+        seq: int,
+        t_capture_ns: int,
+        unit: str,
+        method: str,
+        *,
+        bridge: str | None = None,
+        camera: str | None = None,
+    ) -> None:
+        """Log the method chosen for a unit's record when it differs from the last one (replay path)."""
+        cam = self._cam(bridge, camera)
+        with self._lock:
+            self._check_open()
+            self._log_chosen(cam, seq, t_capture_ns, unit, method)
 
     # ------------------------------------------------------------------ lifetime
     def flush(self) -> None:
@@ -602,3 +902,22 @@ class ViewRecorder:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def quality_of(
+    sigma_xy_px: NDArray[np.float64],
+    contrast_dn: NDArray[np.float64],
+    blur_px: NDArray[np.float64],
+    residual_dn: NDArray[np.float64],
+) -> dict[str, NDArray[np.float64]]:
+    """Per-corner quality fields of one target observation (``corners`` stream) for :meth:`ViewRecorder.log_corners`.
+
+    ``sigma_px`` is the radial 1-sigma of each corner, ``sqrt(sx^2 + sy^2)`` (px), from the (2, 2) ``sigma_xy_px``.
+    """
+    s = np.asarray(sigma_xy_px, dtype=np.float64).reshape(2, 2)
+    return {
+        "sigma_px": np.hypot(s[:, 0], s[:, 1]),
+        "contrast_dn": np.asarray(contrast_dn, dtype=np.float64).reshape(2),
+        "blur_px": np.asarray(blur_px, dtype=np.float64).reshape(2),
+        "residual_dn": np.asarray(residual_dn, dtype=np.float64).reshape(2),
+    }
