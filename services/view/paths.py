@@ -9,7 +9,8 @@ and a network operator navigates the entity tree by bridge, then camera (STYLE.m
     bridge/<b>/camera/<c>/image/corners                Points2D, thumbnail px, labels "<target>.L|R"
     bridge/<b>/camera/<c>/events                       TextLog with level (alarms, lost targets, haze, …)
     …/target/<t>/crop                                  Image: the pixels the target was measured on (lossless)
-    …/target/<t>/crop/corners|edges|windows            fitted corners, edge line, corner-fit windows (crop px)
+    …/target/<t>/crop/fit                              Points2D fitted corners, LineStrips2D the edge through them,
+                                                       Boxes2D the corner-fit windows (crop px)
     …/target/<t>/raw/dx_mm|dy_mm                       Scalars: uncorrected displacement (METHOD.md Eq. 2)
     …/target/<t>/corrected/dx_mm|dy_mm|dz_mm           Scalars: compensated displacement, primary method
     …/target/<t>/alt/<method>/corrected/dx_mm|…        the same target by another method (also_compute)
@@ -74,8 +75,12 @@ class CameraPaths:
         return f"{self.prefix}/target/{target_id}"
 
     def crop(self, target_id: str) -> str:
-        """The zoomed crop image; overlays are its children ``corners``, ``edges``, ``windows``."""
+        """The zoomed crop image (its child ``fit`` holds the overlay)."""
         return f"{self.target(target_id)}/crop"
+
+    def crop_fit(self, target_id: str) -> str:
+        """The overlay of a crop: fitted corners (Points2D), edge line (LineStrips2D), windows (Boxes2D)."""
+        return f"{self.crop(target_id)}/fit"
 
     def target_series(
         self, target_id: str, kind: str, axis: str, *, method: str | None = None, unit: str | None = None

@@ -471,14 +471,13 @@ class ViewRecorder:
         for field in QUALITY_FIELDS:
             for k in (0, 1):
                 self._style(p.quality_series(tid, field, k), _QUALITY_RGB[field][k], f"{field} c{k}")
-        crop = p.crop(tid)
         self.rec.log(
-            f"{crop}/corners",
+            p.crop_fit(tid),
             rr.Points2D.from_fields(radii=rr.Radius.ui_points(5.0), show_labels=True),
+            rr.LineStrips2D.from_fields(radii=rr.Radius.ui_points(1.0), colors=[cam.color(tid)]),
+            rr.Boxes2D.from_fields(radii=rr.Radius.ui_points(1.0), colors=[_WINDOW_RGB]),
             static=True,
         )
-        self.rec.log(f"{crop}/edges", rr.LineStrips2D.from_fields(radii=rr.Radius.ui_points(1.0)), static=True)
-        self.rec.log(f"{crop}/windows", rr.Boxes2D.from_fields(radii=rr.Radius.ui_points(1.0)), static=True)
 
     def _log_annotations(self, cam: _Camera) -> None:
         """Static annotation context at the camera's ``image``: one class per target (and a yellow 'doubtful'
@@ -666,22 +665,22 @@ class ViewRecorder:
             self._style_target(cam, crop.target_id)
             self._set_frame_time(crop.seq, crop.t_capture_ns)
             self.rec.log(base, rr.Image(px), rr.AnyValues(x0_px=int(crop.x0), y0_px=int(crop.y0), status=st))
-            color = _DOUBTFUL_RGB if st == "doubtful" else cam.color(crop.target_id)
+            # the whole fit in one entity and one call (each rr.log costs ~1 ms here): corners, edge, windows
             if ov is None:
-                self.rec.log(f"{base}/corners", rr.Points2D(np.zeros((0, 2))))
-                self.rec.log(f"{base}/edges", rr.LineStrips2D([]))
-                self.rec.log(f"{base}/windows", rr.Boxes2D(mins=np.zeros((0, 2)), sizes=np.zeros((0, 2))))
+                fit: list[object] = [
+                    rr.Points2D(np.zeros((0, 2))),
+                    rr.LineStrips2D([]),
+                    rr.Boxes2D(mins=np.zeros((0, 2)), sizes=np.zeros((0, 2))),
+                ]
             else:
-                self.rec.log(f"{base}/corners", rr.Points2D(ov.corners_xy, labels=["L", "R"], colors=[color, color]))
-                self.rec.log(f"{base}/edges", rr.LineStrips2D([ov.edge_xy], colors=[color]))
-                self.rec.log(
-                    f"{base}/windows",
-                    rr.Boxes2D(
-                        mins=ov.window_mins_xy,
-                        sizes=np.full((2, 2), ov.window_size_px),
-                        colors=[_WINDOW_RGB, _WINDOW_RGB],
-                    ),
-                )
+                rgb = _DOUBTFUL_RGB if st == "doubtful" else cam.color(crop.target_id)
+                color = np.array([[*rgb, 255], [*rgb, 255]], dtype=np.uint8)
+                fit = [
+                    rr.Points2D(ov.corners_xy, labels=["L", "R"], colors=color),
+                    rr.LineStrips2D([ov.edge_xy]),
+                    rr.Boxes2D(mins=ov.window_mins_xy, sizes=np.full((2, 2), ov.window_size_px)),
+                ]
+            self.rec.log(cam.paths.crop_fit(crop.target_id), *fit)  # type: ignore[arg-type]
             self.crops_logged += 1
             self._maybe_drain()
 

@@ -134,6 +134,9 @@ def _batches(
         batch_readahead=0,
         fragment_readahead=0,
         use_threads=False,
+        # pre_buffer (the default) reads ahead every selected row group of a file: memory then grows with the
+        # file, measured here (+26 MB over six 1,000-frame rois files, +6 MB without)
+        fragment_scan_options=ds.ParquetFragmentScanOptions(pre_buffer=False),
     )
     for batch in scanner.to_batches():
         if batch.num_rows:
