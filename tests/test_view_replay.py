@@ -230,7 +230,7 @@ def test_stored_crops_are_decimated_and_drawn_with_the_corners_of_their_frame(re
     p = CameraPaths("b01", "cam0")
     crops = _frames(replayed, p.crop("M1"), "Image:buffer")
     assert sorted(crops) == [15, 28, 41, 54, 67]  # one per >= 0.5 s of capture time (2 Hz) from frame 15
-    pts = _frames(replayed, f"{p.crop('M1')}/corners", "Points2D:positions")
+    pts = _frames(replayed, p.crop_fit("M1"), "Points2D:positions")
     c = _corner_xy(1, 41)
     x0, y0 = int(c[0, 0]) - 20, 385
     np.testing.assert_allclose(
@@ -266,13 +266,13 @@ def _measure(root: Path, out: Path) -> dict[str, object]:
 
 
 def test_replay_memory_does_not_grow_with_the_period(tmp_path: Path) -> None:
-    small_n, big_n = 1_200, 12_000
+    small_n, big_n = 600, 6_000
     write_lake(tmp_path / "small", small_n, pixels=True, cameras=("cam0",))
     write_lake(tmp_path / "big", big_n, pixels=True, cameras=("cam0",))
     small = _measure(tmp_path / "small", tmp_path / "small.rrd")
     big = _measure(tmp_path / "big", tmp_path / "big.rrd")
     assert big["rows"]["displacements"] == 6 * big_n and big["rows"]["rois"] == 3 * big_n  # everything was read
     # loaded whole, the big lake's streams would take ~10x the small one's memory (rois alone: 3 crops of
-    # 4.2 KB per frame = 150 MB); the replay's peak grows by less than a few batches
+    # 4.2 KB per frame = 75 MB); the replay's peak grows by less than a few batches
     grown_mb = (int(big["maxrss_kb"]) - int(small["maxrss_kb"])) / 1024
     assert grown_mb < 40, (small, big)

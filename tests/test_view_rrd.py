@@ -183,9 +183,9 @@ def test_schema_has_image_overlay_series_motion_and_event_columns(rrd: Path) -> 
             expected.add(f"/{P.quality_series(tid, field, 1)}:Scalars:scalars")
         expected |= {
             f"/{P.crop(tid)}:Image:buffer",
-            f"/{P.crop(tid)}/corners:Points2D:positions",
-            f"/{P.crop(tid)}/edges:LineStrips2D:strips",
-            f"/{P.crop(tid)}/windows:Boxes2D:half_sizes",
+            f"/{P.crop(tid)}/fit:Points2D:positions",
+            f"/{P.crop(tid)}/fit:LineStrips2D:strips",
+            f"/{P.crop(tid)}/fit:Boxes2D:half_sizes",
         }
     expected.add(f"/{P.method_log('u1')}:TextLog:text")
     assert {"frame", "capture_time"} <= cols
@@ -358,7 +358,7 @@ def test_crops_carry_fitted_corners_edge_and_corner_windows_in_crop_pixels(rrd: 
     crop = P.crop("M1")
     images = _rows(rrd, crop, "Image:buffer")
     assert sorted(images) == [0, 3, 6, 9]  # every third frame, as logged
-    pts = _rows(rrd, f"{crop}/corners", "Points2D:positions")
+    pts = _rows(rrd, f"{crop}/fit", "Points2D:positions")
     c = _corners(3)[0]["M1"]
     x0, y0 = round(c[0, 0]) - 20, round(c[0, 1]) - 24
     # full-frame px -> crop px with rerun's pixel centre at i + 0.5
@@ -366,21 +366,21 @@ def test_crops_carry_fitted_corners_edge_and_corner_windows_in_crop_pixels(rrd: 
         pts[3], [[c[0, 0] - x0 + 0.5, c[0, 1] - y0 + 0.5], [c[1, 0] - x0 + 0.5, c[1, 1] - y0 + 0.5]]
     )
     # the corner-fit window of detect: (2R+1)^2 px centred on the rounded corner, R = min(0.4 D, D/2 - 3, 24)
-    half = _rows(rrd, f"{crop}/windows", "Boxes2D:half_sizes")[3]
-    centres = _rows(rrd, f"{crop}/windows", "Boxes2D:centers")[3]
+    half = _rows(rrd, f"{crop}/fit", "Boxes2D:half_sizes")[3]
+    centres = _rows(rrd, f"{crop}/fit", "Boxes2D:centers")[3]
     np.testing.assert_allclose(half, [[24.5, 24.5], [24.5, 24.5]])  # D = 100 px -> R = 24
     np.testing.assert_allclose(centres[0], [round(c[0, 0]) - x0 + 0.5, round(c[0, 1]) - y0 + 0.5])
     # the edge through both corners, clipped to the 64 x 48 crop
-    strip = _rows(rrd, f"{crop}/edges", "LineStrips2D:strips")[3][0]
+    strip = _rows(rrd, f"{crop}/fit", "LineStrips2D:strips")[3][0]
     np.testing.assert_allclose(strip, [[0.0, 24.5], [64.0, 24.5]])
 
 
 def test_a_lost_target_crop_is_shown_bare_never_with_old_corners(rrd: Path) -> None:
     crop = P.crop("M2")  # M2 is lost on seq % 4 == 1: seq 9 is a crop frame
     assert 9 in _rows(rrd, crop, "Image:buffer")
-    assert _rows(rrd, f"{crop}/corners", "Points2D:positions")[9] == []
-    assert _rows(rrd, f"{crop}/windows", "Boxes2D:half_sizes")[9] == []
-    assert len(_rows(rrd, f"{crop}/corners", "Points2D:positions")[6]) == 2
+    assert _rows(rrd, f"{crop}/fit", "Points2D:positions")[9] == []
+    assert _rows(rrd, f"{crop}/fit", "Boxes2D:half_sizes")[9] == []
+    assert len(_rows(rrd, f"{crop}/fit", "Points2D:positions")[6]) == 2
 
 
 def test_fit_quality_series_per_target_and_corner(rrd: Path) -> None:
