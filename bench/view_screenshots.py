@@ -308,6 +308,7 @@ def screenshot(rrd: Path, out_png: Path, wait_s: float) -> float:
                 time.monotonic() - t_shot,
                 _png_std(png),
             )
+            out_png.write_bytes(png)  # the latest, also when the wait runs out
             if last is not None and _png_std(png) > 10.0 and abs(_png_std(png) - _png_std(last)) < 0.2:
                 break
             last = png

@@ -426,6 +426,9 @@ def replay_store(
     cams = list(cameras) if cameras else discover_cameras(root, bridge)
     if not cams:
         raise ReplayError(f"bridge {bridge!r} has no data in the store {root}")
+    # each batch is flushed before the next is read; the flush must really wait (a live view gives up after 2 s)
+    # or a sink slower than the reader piles the period up in rerun's queue
+    recorder_kwargs.setdefault("flush_timeout_s", 120.0)
     report = ReplayReport(cameras=cams)
     rec: ViewRecorder | None = None
     try:
