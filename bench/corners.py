@@ -353,8 +353,22 @@ def part_c(rng):
         t = time.perf_counter()
         lk.get_displacements(autosave=False)
         res["pyidi_lk_us_per_corner"] = (time.perf_counter() - t) / (nf - 1) / n * 1e6
-    # Tracker.process for 10 targets
+    res.update(tracker_speed(rng))
+    return res
+
+
+def tracker_speed(rng, n_frames: int = 150) -> dict:
+    """Frames/s of Tracker.process for 10 targets (20 corners) on 1800x540 frames, one thread."""
     from bridgecam.schemas.site import parse_site
+
+    R = auto_half_window_px(80.0)
+    W, H = 1800, 540
+    grid = [(i, j) for i in range(5) for j in range(2)]
+    centres = [np.array([200.0 + 330 * i, 140.0 + 260 * j]) + rng.uniform(-0.5, 0.5, 2) for i, j in grid]
+    boards = [board_facing(c, 80.0, black_dn=30, white_dn=220, blur_sigma_px=1.0) for c in centres]
+    frames = [render((H, W), boards, read_noise_dn=2.0, rng=rng) for _ in range(4)]
+    n = 2 * len(boards)
+    res: dict = {"R": R}
 
     site = parse_site(
         {
@@ -373,7 +387,7 @@ def part_c(rng):
     )
     tr = Tracker(site)
     tr.process(FullFrame(frames[0]), 0, 0)
-    nfr = 150
+    nfr = n_frames
     views = [FullFrame(f) for f in frames]
     t = time.perf_counter()
     for k in range(1, nfr + 1):
@@ -437,9 +451,17 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer samples (smoke run)")
     ap.add_argument("--seed", type=int, default=2024)
+    ap.add_argument("--speed", action="store_true", help="only Tracker.process frames/s for 10 targets")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     rng = np.random.default_rng(args.seed)
+    if args.speed:
+        runs = [tracker_speed(rng, 300)["tracker_fps_10_targets"] for _ in range(3)]
+        print(
+            f"Tracker.process, 10 targets (1800x540 frames), 3 runs of 300 frames: "
+            f"{', '.join(f'{v:.0f}' for v in runs)} frames/s (best {max(runs):.0f})"
+        )
+        return 0
     n_a, f_a = (6, 4) if args.quick else (24, 6)
     n_b, f_b = (3, 3) if args.quick else (10, 4)
     t0 = time.perf_counter()

@@ -37,7 +37,7 @@ from numpy.typing import NDArray
 F64 = NDArray[np.float64]
 log = logging.getLogger(__name__)
 
-N_PARAMS = 7
+N_PARAMS = 11  # cx, cy, theta1, theta2, s, a, b, and the offset and amplitude gradients (x, y)
 _SQRT2 = math.sqrt(2.0)
 _TWO_OVER_SQRTPI = 2.0 / math.sqrt(math.pi)
 _U_CUT = 5.5  # |erf argument| beyond which erf = +-1 to 1e-14 and its derivative is 0 (symmetric: keeps the model odd)
@@ -69,6 +69,10 @@ class CornerFit:
     contrast_dn : (N,) black-white amplitude ``2|a|``, DN.
     offset_dn : (N,) mean level ``b``, DN.
     residual_dn : (N,) RMS fit residual, DN.
+    gradient_dn_per_px : (N, 4) fitted gradients of the offset (x, y) and of the contrast half-amplitude
+        (x, y) over the window, DN/px (illumination, vignetting).
+    level_stats : (N, 5) ``(sum r^2, sum I r^2, sum I, sum I^2, n)`` of the residuals against the model level
+        (for :func:`noise_model_from_fit`).
     converged : (N,) bool.
     iterations : (N,) int, model evaluations used.
     polarity : (N,) int, +1 when the quadrant below-right of the corner is bright, -1 otherwise (0 if failed).
@@ -81,6 +85,8 @@ class CornerFit:
     contrast_dn: F64
     offset_dn: F64
     residual_dn: F64
+    gradient_dn_per_px: F64
+    level_stats: F64
     converged: NDArray[np.bool_]
     iterations: NDArray[np.int64]
     polarity: NDArray[np.int64]
@@ -105,6 +111,8 @@ class CornerFit:
             contrast_dn=nan1.copy(),
             offset_dn=nan1.copy(),
             residual_dn=nan1.copy(),
+            gradient_dn_per_px=np.full((n, 4), np.nan),
+            level_stats=np.full((n, 5), np.nan),
             converged=np.zeros(n, dtype=bool),
             iterations=np.zeros(n, dtype=np.int64),
             polarity=np.zeros(n, dtype=np.int64),
@@ -138,115 +146,110 @@ def _erf_and_slope(u: float) -> tuple[float, float]:
     return e, _TWO_OVER_SQRTPI * ex
 
 
+@nb.njit(cache=True, fastmath=False, inline="always")
+def _edge_profile(u: float) -> tuple[float, float]:
+    """``(erf(u), d erf / du)``, exactly +-1 and 0 beyond the cut (keeps the model odd)."""
+    if u > _U_CUT:
+        return 1.0, 0.0
+    if u < -_U_CUT:
+        return -1.0, 0.0
+    return _erf_and_slope(u)
+
+
+@nb.njit(cache=True, fastmath=False, inline="always")
+def _pixel_model(p: F64, dx: float, dy: float, wx: float, wy: float, geo: tuple[float, float, float, float, float]):
+    """Model value and the pieces of its Jacobian at one pixel.
+
+    ``dx, dy``: pixel minus corner; ``wx, wy``: pixel minus window centre (the gradients' origin);
+    ``geo = (cos th1, sin th1, cos th2, sin th2, 1 / (sqrt2 s))``. Returns ``(I, E, A1, A2, d1, d2, t1, t2)``
+    with ``E = E1 E2`` and ``A_k = dI / dd_k`` (0 away from both edges).
+    """
+    c1, s1, c2, s2, k = geo
+    d1 = -dx * s1 + dy * c1
+    d2 = -dx * s2 + dy * c2
+    e1, q1 = _edge_profile(d1 * k)
+    e2, q2 = _edge_profile(d2 * k)
+    e12 = e1 * e2
+    amp = p[5] + p[9] * wx + p[10] * wy  # local black-white half-amplitude
+    model = p[6] + p[7] * wx + p[8] * wy + amp * e12
+    ak = amp * k
+    A1 = ak * q1 * e2
+    A2 = ak * e1 * q2
+    t1 = dx * c1 + dy * s1
+    t2 = dx * c2 + dy * s2
+    return model, e12, A1, A2, d1, d2, t1, t2
+
+
 @nb.njit(cache=True, fastmath=False)
-def _normal_equations(patch: F64, ox: float, oy: float, p: F64, H: F64, g: F64) -> tuple[float, int]:
-    """Accumulate ``J^T J`` (H, 7x7) and ``J^T r`` (g) of the corner model over one patch; return (SSR, n)."""
-    cx, cy, th1, th2, s, a, b = p[0], p[1], p[2], p[3], p[4], p[5], p[6]
-    c1, s1 = math.cos(th1), math.sin(th1)
-    c2, s2 = math.cos(th2), math.sin(th2)
-    k = 1.0 / (_SQRT2 * s)
+def _normal_equations(
+    patch: F64, ox: float, oy: float, p: F64, H: F64, g: F64, J: F64, noise: F64, censor: F64, stats: F64
+) -> tuple[float, float, int]:
+    """Accumulate the weighted ``J^T W J`` (H, upper triangle, 11x11) and ``J^T W r`` (g) over one patch.
+
+    Weight ``w = 1 / (noise[0] + noise[1] * max(I_model, 0))`` (read variance + shot-noise gain); pixels at or
+    beyond the censoring levels ``censor = (lo, hi)`` (clipped: saturated or black) get no weight. Returns
+    ``(chi2, SSR, n_used)``; ``stats`` receives ``(sum r^2, sum I r^2, sum I, sum I^2, n)`` of the used pixels
+    (for the level-dependent noise estimate, :func:`noise_model_from_stats`).
+    """
+    cx, cy, s = p[0], p[1], p[4]
+    geo = (math.cos(p[2]), math.sin(p[2]), math.cos(p[3]), math.sin(p[3]), 1.0 / (_SQRT2 * s))
     inv_s = 1.0 / s
-    ak = a * k
     for i in range(N_PARAMS):
         g[i] = 0.0
         for j in range(N_PARAMS):
             H[i, j] = 0.0
-    h00 = h01 = h02 = h03 = h04 = h05 = h06 = 0.0
-    h11 = h12 = h13 = h14 = h15 = h16 = 0.0
-    h22 = h23 = h24 = h25 = h26 = 0.0
-    h33 = h34 = h35 = h36 = 0.0
-    h44 = h45 = h46 = 0.0
-    h55 = h56 = 0.0
-    h66 = 0.0
-    g0 = g1_ = g2_ = g3 = g4 = g5 = g6 = 0.0
+    for i in range(5):
+        stats[i] = 0.0
+    chi2 = 0.0
     ssr = 0.0
+    n_used = 0
     nh, nw = patch.shape
+    wcx = ox + 0.5 * (nw - 1)
+    wcy = oy + 0.5 * (nh - 1)
+    lo, hi = censor[0], censor[1]
     for i in range(nh):
         dy = oy + i - cy
+        wy = oy + i - wcy
         for j in range(nw):
-            dx = ox + j - cx
-            d1 = -dx * s1 + dy * c1
-            d2 = -dx * s2 + dy * c2
-            u1 = d1 * k
-            u2 = d2 * k
-            if u1 > _U_CUT:
-                e1 = 1.0
-                q1 = 0.0
-            elif u1 < -_U_CUT:
-                e1 = -1.0
-                q1 = 0.0
-            else:
-                e1, q1 = _erf_and_slope(u1)
-            if u2 > _U_CUT:
-                e2 = 1.0
-                q2 = 0.0
-            elif u2 < -_U_CUT:
-                e2 = -1.0
-                q2 = 0.0
-            else:
-                e2, q2 = _erf_and_slope(u2)
-            e12 = e1 * e2
-            r = patch[i, j] - (b + a * e12)
-            ssr += r * r
-            # J_b = 1, J_a = e12 always; the rest vanish away from both edges
-            h55 += e12 * e12
-            h56 += e12
-            h66 += 1.0
-            g5 += e12 * r
-            g6 += r
-            if q1 == 0.0 and q2 == 0.0:
+            v = patch[i, j]
+            if v <= lo or v >= hi:
                 continue
-            A1 = ak * q1 * e2  # dI/dd1
-            A2 = ak * e1 * q2  # dI/dd2
-            t1 = dx * c1 + dy * s1
-            t2 = dx * c2 + dy * s2
-            J0 = A1 * s1 + A2 * s2
-            J1 = -(A1 * c1 + A2 * c2)
-            J2 = -A1 * t1
-            J3 = -A2 * t2
-            J4 = -(A1 * d1 + A2 * d2) * inv_s
-            h00 += J0 * J0
-            h01 += J0 * J1
-            h02 += J0 * J2
-            h03 += J0 * J3
-            h04 += J0 * J4
-            h05 += J0 * e12
-            h06 += J0
-            h11 += J1 * J1
-            h12 += J1 * J2
-            h13 += J1 * J3
-            h14 += J1 * J4
-            h15 += J1 * e12
-            h16 += J1
-            h22 += J2 * J2
-            h23 += J2 * J3
-            h24 += J2 * J4
-            h25 += J2 * e12
-            h26 += J2
-            h33 += J3 * J3
-            h34 += J3 * J4
-            h35 += J3 * e12
-            h36 += J3
-            h44 += J4 * J4
-            h45 += J4 * e12
-            h46 += J4
-            g0 += J0 * r
-            g1_ += J1 * r
-            g2_ += J2 * r
-            g3 += J3 * r
-            g4 += J4 * r
-    H[0, 0], H[0, 1], H[0, 2], H[0, 3], H[0, 4], H[0, 5], H[0, 6] = h00, h01, h02, h03, h04, h05, h06
-    H[1, 1], H[1, 2], H[1, 3], H[1, 4], H[1, 5], H[1, 6] = h11, h12, h13, h14, h15, h16
-    H[2, 2], H[2, 3], H[2, 4], H[2, 5], H[2, 6] = h22, h23, h24, h25, h26
-    H[3, 3], H[3, 4], H[3, 5], H[3, 6] = h33, h34, h35, h36
-    H[4, 4], H[4, 5], H[4, 6] = h44, h45, h46
-    H[5, 5], H[5, 6] = h55, h56
-    H[6, 6] = h66
+            dx = ox + j - cx
+            wx = ox + j - wcx
+            model, e12, A1, A2, d1, d2, t1, t2 = _pixel_model(p, dx, dy, wx, wy, geo)
+            r = v - model
+            w = 1.0 / (noise[0] + noise[1] * max(model, 0.0))
+            chi2 += w * r * r
+            ssr += r * r
+            n_used += 1
+            r2 = r * r
+            stats[0] += r2
+            stats[1] += model * r2
+            stats[2] += model
+            stats[3] += model * model
+            J[0] = A1 * geo[1] + A2 * geo[3]
+            J[1] = -(A1 * geo[0] + A2 * geo[2])
+            J[2] = -A1 * t1
+            J[3] = -A2 * t2
+            J[4] = -(A1 * d1 + A2 * d2) * inv_s
+            J[5] = e12
+            J[6] = 1.0
+            J[7] = wx
+            J[8] = wy
+            J[9] = wx * e12
+            J[10] = wy * e12
+            # the geometric columns vanish away from both edges: skip their products there
+            first = 0 if (A1 != 0.0 or A2 != 0.0) else 5
+            for a in range(first, N_PARAMS):
+                wa = w * J[a]
+                g[a] += wa * r
+                for b in range(a, N_PARAMS):
+                    H[a, b] += wa * J[b]
+    stats[4] = n_used
     for i in range(N_PARAMS):
         for j in range(i):
             H[i, j] = H[j, i]
-    g[0], g[1], g[2], g[3], g[4], g[5], g[6] = g0, g1_, g2_, g3, g4, g5, g6
-    return ssr, nh * nw
+    return chi2, ssr, n_used
 
 
 @nb.njit(cache=True, fastmath=False)
@@ -337,6 +340,80 @@ def _cold_start(patch: F64, ox: float, oy: float, gx: float, gy: float, p: F64) 
     else:
         p[5] = 0.0
         p[6] = mean
+    for i in range(7, N_PARAMS):
+        p[i] = 0.0
+
+
+@nb.njit(cache=True, fastmath=False)
+def _lm_fit_one(patch: F64, ox: float, oy: float, p: F64, max_iter: int, noise: F64, censor: F64, ws: F64) -> tuple:
+    """Levenberg-Marquardt fit of one patch from the start ``p`` (updated in place).
+
+    ``ws`` is a workspace ``(6 + 2 * 11, 11)``. Returns ``(status, chi2, ssr, n_used, evaluations)``; on
+    return ``ws[0:11]`` holds the normal matrix at the solution and ``ws[22:23, 0:5]`` the level statistics.
+    """
+    n = N_PARAMS
+    H = ws[0:n]
+    Hn = ws[n : 2 * n]
+    A = ws[2 * n : 3 * n]
+    L = ws[3 * n : 4 * n]
+    g, gn, delta, pn, J = ws[4 * n], ws[4 * n + 1], ws[4 * n + 2], ws[4 * n + 3], ws[4 * n + 4]
+    stats, stats_n = ws[4 * n + 5], ws[4 * n + 6]
+    nh, nw = patch.shape
+    wcx = ox + 0.5 * (nw - 1)
+    wcy = oy + 0.5 * (nh - 1)
+    half = 0.5 * min(nh, nw)
+    status = _ST_MAXITER
+    chi2, ssr, npix = _normal_equations(patch, ox, oy, p, H, g, J, noise, censor, stats)
+    evals = 1
+    lam = 1e-3
+    if not math.isfinite(chi2):
+        return _ST_NONFINITE, chi2, ssr, npix, evals
+    while evals <= max_iter + 1:
+        for i in range(n):
+            for j in range(n):
+                A[i, j] = H[i, j]
+            A[i, i] = H[i, i] * (1.0 + lam) + 1e-12
+        if not _cholesky_solve(A, g, delta, L):
+            lam *= 10.0
+            if lam > 1e8:
+                status = _ST_DIVERGED
+                break
+            continue
+        step_xy = math.sqrt(delta[0] * delta[0] + delta[1] * delta[1])
+        if step_xy < _STEP_TOL_PX and abs(delta[4]) < 1e-2 and lam < 1e-1:
+            for i in range(n):
+                p[i] += delta[i]
+            status = _ST_OK
+            break
+        if evals > max_iter:
+            break
+        for i in range(n):
+            pn[i] = p[i] + delta[i]
+        if pn[4] < _MIN_BLUR_PX:
+            pn[4] = _MIN_BLUR_PX
+        chi2_n, ssr_n, npix_n = _normal_equations(patch, ox, oy, pn, Hn, gn, J, noise, censor, stats_n)
+        evals += 1
+        if math.isfinite(chi2_n) and chi2_n <= chi2:
+            for i in range(n):
+                p[i] = pn[i]
+                g[i] = gn[i]
+                for j in range(n):
+                    H[i, j] = Hn[i, j]
+            for i in range(5):
+                stats[i] = stats_n[i]
+            chi2, ssr, npix = chi2_n, ssr_n, npix_n
+            lam = max(lam * 0.1, 1e-7)
+        else:
+            lam *= 10.0
+            if lam > 1e8:
+                status = _ST_DIVERGED
+                break
+    if status == _ST_OK:
+        if not (abs(p[0] - wcx) < half - 1.0 and abs(p[1] - wcy) < half - 1.0):
+            status = _ST_LEFT_WINDOW
+        elif not (p[4] < half and math.isfinite(p[0]) and math.isfinite(p[1])):
+            status = _ST_DIVERGED
+    return status, chi2, ssr, npix, evals
 
 
 @nb.njit(cache=True, fastmath=False)
@@ -346,102 +423,50 @@ def _fit_batch(
     params: F64,
     cold: NDArray[np.bool_],
     max_iter: int,
+    noise: F64,
+    censor: F64,
     cov_xy: F64,
-    ssr_out: F64,
-    n_out: NDArray[np.int64],
+    fit_out: F64,
     iters_out: NDArray[np.int64],
     status_out: NDArray[np.int64],
 ) -> None:
-    """Levenberg-Marquardt fit of every patch; ``params`` (N, 7) holds the start and receives the result."""
-    n_corners = patches.shape[0]
-    H = np.empty((N_PARAMS, N_PARAMS))
-    Hn = np.empty((N_PARAMS, N_PARAMS))
-    A = np.empty((N_PARAMS, N_PARAMS))
-    L = np.empty((N_PARAMS, N_PARAMS))
-    g = np.empty(N_PARAMS)
-    gn = np.empty(N_PARAMS)
-    delta = np.empty(N_PARAMS)
-    pn = np.empty(N_PARAMS)
-    Hinv_col = np.empty(N_PARAMS)
-    e = np.empty(N_PARAMS)
-    for c in range(n_corners):
+    """Fit every patch (:func:`_lm_fit_one`); ``params`` (N, 11) holds the start and receives the result.
+
+    ``noise`` (N, 2) and ``censor`` (N, 2) per patch; ``fit_out`` (N, 8) receives
+    ``(chi2, SSR, n_used, sum r^2, sum I r^2, sum I, sum I^2, n)``; ``cov_xy`` (N, 2, 2) the (cx, cy) block of
+    ``H^-1`` (unscaled).
+    """
+    n = N_PARAMS
+    ws = np.empty((4 * n + 7, n))
+    e = np.empty(n)
+    col = np.empty(n)
+    for c in range(patches.shape[0]):
         patch = patches[c]
         ox = origins[c, 0]
         oy = origins[c, 1]
         p = params[c]
-        nh, nw = patch.shape
-        wcx = ox + 0.5 * (nw - 1)
-        wcy = oy + 0.5 * (nh - 1)
-        half = 0.5 * min(nh, nw)
         if cold[c]:
             _cold_start(patch, ox, oy, p[0], p[1], p)
-        status = _ST_MAXITER
-        ssr, npix = _normal_equations(patch, ox, oy, p, H, g)
-        evals = 1
-        lam = 1e-3
-        if not math.isfinite(ssr):
-            status = _ST_NONFINITE
-        else:
-            while evals <= max_iter + 1:
-                for i in range(N_PARAMS):
-                    for j in range(N_PARAMS):
-                        A[i, j] = H[i, j]
-                    A[i, i] = H[i, i] * (1.0 + lam) + 1e-12
-                if not _cholesky_solve(A, g, delta, L):
-                    lam *= 10.0
-                    if lam > 1e8:
-                        status = _ST_DIVERGED
-                        break
-                    continue
-                step_xy = math.sqrt(delta[0] * delta[0] + delta[1] * delta[1])
-                if step_xy < _STEP_TOL_PX and abs(delta[4]) < 1e-2 and lam < 1e-1:
-                    for i in range(N_PARAMS):
-                        p[i] += delta[i]
-                    status = _ST_OK
-                    break
-                if evals > max_iter:
-                    break
-                for i in range(N_PARAMS):
-                    pn[i] = p[i] + delta[i]
-                if pn[4] < _MIN_BLUR_PX:
-                    pn[4] = _MIN_BLUR_PX
-                ssr_n, _ = _normal_equations(patch, ox, oy, pn, Hn, gn)
-                evals += 1
-                if math.isfinite(ssr_n) and ssr_n <= ssr:
-                    for i in range(N_PARAMS):
-                        p[i] = pn[i]
-                        g[i] = gn[i]
-                        for j in range(N_PARAMS):
-                            H[i, j] = Hn[i, j]
-                    ssr = ssr_n
-                    lam = max(lam * 0.1, 1e-7)
-                else:
-                    lam *= 10.0
-                    if lam > 1e8:
-                        status = _ST_DIVERGED
-                        break
-        if status == _ST_OK:
-            if not (abs(p[0] - wcx) < half - 1.0 and abs(p[1] - wcy) < half - 1.0):
-                status = _ST_LEFT_WINDOW
-            elif not (p[4] < half and math.isfinite(p[0]) and math.isfinite(p[1])):
-                status = _ST_DIVERGED
+        status, chi2, ssr, npix, evals = _lm_fit_one(patch, ox, oy, p, max_iter, noise[c], censor[c], ws)
         # covariance of (cx, cy): columns 0 and 1 of H^-1
-        ok_inv = True
-        for col in range(2):
-            for i in range(N_PARAMS):
+        H = ws[0:n]
+        L = ws[3 * n : 4 * n]
+        for k in range(2):
+            for i in range(n):
                 e[i] = 0.0
-            e[col] = 1.0
-            if not _cholesky_solve(H, e, Hinv_col, L):
-                ok_inv = False
+            e[k] = 1.0
+            if not _cholesky_solve(H, e, col, L):
+                cov_xy[c, :, :] = np.nan
+                if status == _ST_OK:
+                    status = _ST_DIVERGED
                 break
-            cov_xy[c, 0, col] = Hinv_col[0]
-            cov_xy[c, 1, col] = Hinv_col[1]
-        if not ok_inv:
-            cov_xy[c, :, :] = np.nan
-            if status == _ST_OK:
-                status = _ST_DIVERGED
-        ssr_out[c] = ssr
-        n_out[c] = npix
+            cov_xy[c, 0, k] = col[0]
+            cov_xy[c, 1, k] = col[1]
+        fit_out[c, 0] = chi2
+        fit_out[c, 1] = ssr
+        fit_out[c, 2] = npix
+        for i in range(5):
+            fit_out[c, 3 + i] = ws[4 * n + 5, i]
         iters_out[c] = evals
         status_out[c] = status
 
@@ -484,6 +509,46 @@ def _window_origin(guess_xy_px: F64, half_window_px: int) -> NDArray[np.int64]:
     return (np.rint(guess_xy_px).astype(np.int64) - half_window_px).astype(np.int64)
 
 
+def _start_params(n: int, guesses: F64, init: CornerFit | None) -> tuple[F64, NDArray[np.bool_]]:
+    """Start parameters (N, 11) and which corners start cold (no converged ``init``)."""
+    params = np.zeros((n, N_PARAMS))
+    params[:, 0:2] = guesses
+    cold = np.ones(n, dtype=bool)
+    if init is not None and len(init) == n:
+        warm = init.converged & np.isfinite(init.blur_px) & np.all(np.isfinite(init.angles_rad), axis=1)
+        params[warm, 2:4] = init.angles_rad[warm]
+        params[warm, 4] = init.blur_px[warm]
+        params[warm, 5] = 0.5 * init.contrast_dn[warm] * init.polarity[warm]
+        params[warm, 6] = init.offset_dn[warm]
+        grad = np.nan_to_num(init.gradient_dn_per_px[warm])
+        params[warm, 7:9] = grad[:, 0:2]
+        params[warm, 9:11] = grad[:, 2:4] * init.polarity[warm, None]
+        cold = ~warm
+    return params, cold
+
+
+def _per_patch(value: F64 | tuple[float, float] | None, n: int, default: tuple[float, float]) -> F64:
+    """A (2,) setting broadcast to (n, 2) float64, C-contiguous."""
+    v = np.asarray(default if value is None else value, dtype=np.float64)
+    return np.ascontiguousarray(np.broadcast_to(v.reshape(-1, 2), (n, 2)))
+
+
+def _illumination_shift(pn: F64, origins: F64, size: F64) -> F64:
+    """Apparent corner shift, px (N, 2), from an illumination gradient on the object (applied before the blur).
+
+    For a linear illumination ``L`` and blur variance ``s**2``, ``blur(L R) = L blur(R) + s**2 grad L . grad
+    blur(R)``: to first order the blurred corner moves by ``-s**2 grad L / L`` (towards the dark side). The fit
+    measures ``grad L / L`` as the amplitude gradient over the local amplitude; the fitted position plus
+    ``s**2 grad L / L`` is the geometric corner. (An additive gradient, e.g. flare, changes only the offset and
+    needs no correction.)
+    """
+    wc = origins + 0.5 * (size[:, None] - 1.0)
+    amp = pn[:, 5] + np.sum(pn[:, 9:11] * (pn[:, 0:2] - wc), axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rel = pn[:, 9:11] / amp[:, None]
+    return (pn[:, 4] ** 2)[:, None] * rel
+
+
 def fit_xcorner_patches(
     patches: F64,
     patch_origins_xy_px: NDArray[np.int64] | F64,
@@ -492,6 +557,9 @@ def fit_xcorner_patches(
     init: CornerFit | None = None,
     max_iter: int = 8,
     valid: NDArray[np.bool_] | None = None,
+    noise_model: F64 | tuple[float, float] | None = None,
+    censor_dn: F64 | tuple[float, float] | None = None,
+    min_contrast_dn: float = MIN_CONTRAST_DN,
 ) -> CornerFit:
     """Fit the corner model to pre-cut windows (the batched core of :func:`fit_xcorners`).
 
@@ -500,10 +568,16 @@ def fit_xcorner_patches(
     patches : (N, W, W) float64 windows (DN).
     patch_origins_xy_px : (N, 2) full-image coordinates of each window's top-left pixel centre.
     guesses_xy_px : (N, 2) starting positions, px.
-    init : previous result for the same corners (warm start of angles, blur, contrast, offset); corners whose
-        ``init`` is not converged start cold.
+    init : previous result for the same corners (warm start of angles, blur, contrast, offset, gradients);
+        corners whose ``init`` is not converged start cold.
     max_iter : maximum number of model evaluations after the first one.
     valid : (N,) windows that may be fitted; the others come back NaN, not converged.
+    noise_model : ``(read variance DN**2, shot-noise gain DN)`` of the pixel variance
+        ``var = read + gain * I``, (2,) or (N, 2); the fit is then weighted by ``1 / var`` (maximum likelihood
+        under level-dependent noise). None: unweighted (constant variance). See :func:`noise_model_from_fit`.
+    censor_dn : ``(lo, hi)``, (2,) or (N, 2): pixels ``<= lo`` or ``>= hi`` are clipped (black or saturated) and
+        left out of the fit. None: ``(-inf, inf)``. See :func:`censor_levels`.
+    min_contrast_dn : a fitted contrast ``2|a|`` below this is no corner (scale it with the bit depth).
 
     Returns
     -------
@@ -514,58 +588,126 @@ def fit_xcorner_patches(
         valid = np.ones(n, dtype=bool)
     guesses = np.asarray(guesses_xy_px, dtype=np.float64).reshape(n, 2)
     valid = valid & np.all(np.isfinite(guesses), axis=1)
-    params = np.zeros((n, N_PARAMS))
-    params[:, 0:2] = guesses
-    cold = np.ones(n, dtype=bool)
-    if init is not None and len(init) == n:
-        warm = init.converged & np.isfinite(init.blur_px) & np.all(np.isfinite(init.angles_rad), axis=1)
-        params[warm, 2:4] = init.angles_rad[warm]
-        params[warm, 4] = init.blur_px[warm]
-        params[warm, 5] = 0.5 * init.contrast_dn[warm] * init.polarity[warm]
-        params[warm, 6] = init.offset_dn[warm]
-        cold = ~warm
+    params, cold = _start_params(n, guesses, init)
+    noise = _per_patch(noise_model, n, (1.0, 0.0))
+    censor = _per_patch(censor_dn, n, (-np.inf, np.inf))
     out = CornerFit.empty(n)
     idx = np.flatnonzero(valid)
     if idx.size == 0:
         return out
+    m = idx.size
     pp = np.ascontiguousarray(params[idx])
-    cov = np.empty((idx.size, 2, 2))
-    ssr = np.empty(idx.size)
-    npix = np.empty(idx.size, dtype=np.int64)
-    iters = np.empty(idx.size, dtype=np.int64)
-    status = np.empty(idx.size, dtype=np.int64)
-    sub = patches if idx.size == n else patches[idx]
+    cov = np.empty((m, 2, 2))
+    stats = np.empty((m, 8))
+    iters = np.empty(m, dtype=np.int64)
+    status = np.empty(m, dtype=np.int64)
+    sub = patches if m == n else patches[idx]
+    origins = np.ascontiguousarray(np.asarray(patch_origins_xy_px, dtype=np.float64)[idx])
     _fit_batch(
         np.ascontiguousarray(sub, dtype=np.float64),
-        np.ascontiguousarray(np.asarray(patch_origins_xy_px, dtype=np.float64)[idx]),
+        origins,
         pp,
         np.ascontiguousarray(cold[idx]),
         int(max_iter),
+        np.ascontiguousarray(noise[idx]),
+        np.ascontiguousarray(censor[idx]),
         cov,
-        ssr,
-        npix,
+        stats,
         iters,
         status,
     )
+    size = np.full(m, float(patches.shape[1]))
+    shift = _illumination_shift(pp, origins, size)
     pn, pol = _normalise(pp)
+    npix = stats[:, 2]
     dof = np.maximum(npix - N_PARAMS, 1)
-    var_r = ssr / dof
+    var_r = stats[:, 1] / dof  # RMS residual (DN)
+    scale = stats[:, 0] / dof  # reduced chi^2 (1 when the noise model is right)
     # a flat or noise-only window "fits" a vanishing corner: demand a contrast above the residual level
-    significant = 2.0 * np.abs(pn[:, 5]) >= np.maximum(MIN_CONTRAST_DN, MIN_CONTRAST_TO_RESIDUAL * np.sqrt(var_r))
-    ok = (status == _ST_OK) & significant
-    sig = np.sqrt(np.stack([cov[:, 0, 0], cov[:, 1, 1]], axis=1) * var_r[:, None])
+    significant = 2.0 * np.abs(pn[:, 5]) >= np.maximum(min_contrast_dn, MIN_CONTRAST_TO_RESIDUAL * np.sqrt(var_r))
+    ok = (status == _ST_OK) & significant & np.all(np.isfinite(shift), axis=1)
+    sig = np.sqrt(np.stack([cov[:, 0, 0], cov[:, 1, 1]], axis=1) * scale[:, None])
     okf = ok[:, None]
-    out.xy_px[idx] = np.where(okf, pn[:, 0:2], np.nan)
+    out.xy_px[idx] = np.where(okf, pn[:, 0:2] + shift, np.nan)
     out.sigma_xy_px[idx] = np.where(okf, sig, np.nan)
     out.angles_rad[idx] = np.where(okf, pn[:, 2:4], np.nan)
     out.blur_px[idx] = np.where(ok, pn[:, 4], np.nan)
     out.contrast_dn[idx] = np.where(ok, 2.0 * np.abs(pn[:, 5]), np.nan)
     out.offset_dn[idx] = np.where(ok, pn[:, 6], np.nan)
+    grad = np.column_stack([pn[:, 7:9], pn[:, 9:11] * pol[:, None]])
+    out.gradient_dn_per_px[idx] = np.where(okf, grad, np.nan)
     out.residual_dn[idx] = np.where(ok, np.sqrt(var_r), np.nan)
+    out.level_stats[idx] = np.where(okf, stats[:, 3:8], np.nan)
     out.converged[idx] = ok
     out.iterations[idx] = iters
     out.polarity[idx] = np.where(ok, pol, 0)
     return out
+
+
+def noise_model_from_fit(fit: CornerFit, *, min_read_var_dn2: float = 1e-12) -> tuple[float, float] | None:
+    """Level-dependent noise ``var = read + gain * I`` pooled over the converged corners of a fit.
+
+    A least-squares line through the squared residuals against the model level (``level_stats``). None when
+    there are too few corners or levels to tell. The estimate only sets weights: an error in it costs precision,
+    not bias.
+    """
+    s = fit.level_stats[fit.converged]
+    if s.shape[0] == 0:
+        return None
+    S_r2, S_Ir2, S_I, S_II, N = (float(v) for v in np.nansum(s, axis=0))
+    if N < 50:
+        return None
+    mI, mr2 = S_I / N, S_r2 / N
+    var_I = S_II / N - mI * mI
+    if not var_I > 1e-12 * max(mI * mI, 1e-300):
+        return (max(mr2, min_read_var_dn2), 0.0)
+    gain = (S_Ir2 / N - mI * mr2) / var_I
+    gain = max(gain, 0.0)
+    read = max(mr2 - gain * mI, min_read_var_dn2, 0.01 * mr2)
+    return (read, gain)
+
+
+def censor_levels(image: NDArray[np.generic]) -> tuple[float, float]:
+    """Clipping levels ``(lo, hi)`` of an image: pixels at or beyond them are left out of the corner fit.
+
+    Integer images: 0 and the saturation code (255 for uint8; for uint16 the largest value when it is
+    ``2**k - 1`` for k in 10, 12, 14, 16, i.e. a 10-, 12-, 14- or 16-bit sensor clipped). Float images: 0.0 when
+    the image holds exact zeros, and its maximum when that is 1.0 or ``2**k - 1`` (clipped); else unbounded.
+    """
+    img = np.asarray(image)
+    if img.size == 0:
+        return (-math.inf, math.inf)
+    mx = float(img.max())
+    mn = float(img.min())
+    if img.dtype == np.uint8:
+        return (0.0, 255.0)
+    clipped_hi = mx == 1.0 or any(mx == float(2**k - 1) for k in (8, 10, 12, 14, 16))
+    hi = mx if clipped_hi else math.inf
+    if np.issubdtype(img.dtype, np.integer):
+        return (0.0, hi)
+    return (0.0 if mn == 0.0 else -math.inf, hi)
+
+
+def dn_scale(image: NDArray[np.generic]) -> float:
+    """Full scale of an image over 255: thresholds given in 8-bit DN are multiplied by this.
+
+    uint8: 1. uint16 (and float images above 255): the smallest ``2**k - 1`` (k = 10, 12, 14, 16) that holds the
+    image maximum, over 255 (so a 12-bit image gives 16.06). Float images with values in [0, 1]: 1/255;
+    float images within [0, 255]: 1 (already DN).
+    """
+    img = np.asarray(image)
+    if img.dtype == np.uint8 or img.size == 0:
+        return 1.0
+    mx = float(np.nanmax(img)) if np.issubdtype(img.dtype, np.floating) else float(img.max())
+    if np.issubdtype(img.dtype, np.floating):
+        if mx <= 1.0:
+            return 1.0 / 255.0
+        if mx <= 255.0:
+            return 1.0
+    for k in (10, 12, 14, 16):
+        if mx <= 2**k - 1:
+            return (2**k - 1) / 255.0
+    return max(mx, 1.0) / 255.0
 
 
 def _cut_patches(
