@@ -182,12 +182,15 @@ def _pixel_model(p: F64, dx: float, dy: float, wx: float, wy: float, geo: tuple[
 
 @nb.njit(cache=True, fastmath=False)
 def _normal_equations(
-    patch: F64, ox: float, oy: float, p: F64, H: F64, g: F64, J: F64, noise: F64, censor: F64, stats: F64
+    patch: F64, ox: float, oy: float, p: F64, H: F64, g: F64, J: F64, W: F64, fill_w: bool, censor: F64, stats: F64
 ) -> tuple[float, float, int]:
     """Accumulate the weighted ``J^T W J`` (H, upper triangle, 11x11) and ``J^T W r`` (g) over one patch.
 
-    Weight ``w = 1 / (noise[0] + noise[1] * max(I_model, 0))`` (read variance + shot-noise gain); pixels at or
-    beyond the censoring levels ``censor = (lo, hi)`` (clipped: saturated or black) get no weight. Returns
+    Pixel weights ``W`` (patch-shaped): when ``fill_w``, ``W`` holds ``(read variance, gain)`` in its first two
+    entries on entry and receives ``w = 1 / (read + gain * max(I_model, 0))`` at the current parameters (the
+    weights then stay fixed for the rest of the fit, an iteratively reweighted fit with one reweighting, so the
+    Levenberg-Marquardt steps decrease one fixed objective). Pixels at or beyond the censoring levels
+    ``censor = (lo, hi)`` (clipped: saturated or black) are left out. Returns
     ``(chi2, SSR, n_used)``; ``stats`` receives ``(sum r^2, sum I r^2, sum I, sum I^2, n)`` of the used pixels
     (for the level-dependent noise estimate, :func:`noise_model_from_stats`).
     """
@@ -207,6 +210,7 @@ def _normal_equations(
     wcx = ox + 0.5 * (nw - 1)
     wcy = oy + 0.5 * (nh - 1)
     lo, hi = censor[0], censor[1]
+    read_var, gain = W[0, 0], W[0, 1]
     for i in range(nh):
         dy = oy + i - cy
         wy = oy + i - wcy
@@ -218,7 +222,11 @@ def _normal_equations(
             wx = ox + j - wcx
             model, e12, A1, A2, d1, d2, t1, t2 = _pixel_model(p, dx, dy, wx, wy, geo)
             r = v - model
-            w = 1.0 / (noise[0] + noise[1] * max(model, 0.0))
+            if fill_w:
+                w = 1.0 / (read_var + gain * max(model, 0.0))
+                W[i, j] = w
+            else:
+                w = W[i, j]
             chi2 += w * r * r
             ssr += r * r
             n_used += 1
@@ -345,7 +353,9 @@ def _cold_start(patch: F64, ox: float, oy: float, gx: float, gy: float, p: F64) 
 
 
 @nb.njit(cache=True, fastmath=False)
-def _lm_fit_one(patch: F64, ox: float, oy: float, p: F64, max_iter: int, noise: F64, censor: F64, ws: F64) -> tuple:
+def _lm_fit_one(
+    patch: F64, ox: float, oy: float, p: F64, max_iter: int, noise: F64, censor: F64, ws: F64, W: F64
+) -> tuple:
     """Levenberg-Marquardt fit of one patch from the start ``p`` (updated in place).
 
     ``ws`` is a workspace ``(6 + 2 * 11, 11)``. Returns ``(status, chi2, ssr, n_used, evaluations)``; on
@@ -363,7 +373,9 @@ def _lm_fit_one(patch: F64, ox: float, oy: float, p: F64, max_iter: int, noise: 
     wcy = oy + 0.5 * (nh - 1)
     half = 0.5 * min(nh, nw)
     status = _ST_MAXITER
-    chi2, ssr, npix = _normal_equations(patch, ox, oy, p, H, g, J, noise, censor, stats)
+    W[0, 0] = noise[0]
+    W[0, 1] = noise[1]
+    chi2, ssr, npix = _normal_equations(patch, ox, oy, p, H, g, J, W, True, censor, stats)
     evals = 1
     lam = 1e-3
     if not math.isfinite(chi2):
@@ -391,7 +403,7 @@ def _lm_fit_one(patch: F64, ox: float, oy: float, p: F64, max_iter: int, noise: 
             pn[i] = p[i] + delta[i]
         if pn[4] < _MIN_BLUR_PX:
             pn[4] = _MIN_BLUR_PX
-        chi2_n, ssr_n, npix_n = _normal_equations(patch, ox, oy, pn, Hn, gn, J, noise, censor, stats_n)
+        chi2_n, ssr_n, npix_n = _normal_equations(patch, ox, oy, pn, Hn, gn, J, W, False, censor, stats_n)
         evals += 1
         if math.isfinite(chi2_n) and chi2_n <= chi2:
             for i in range(n):
@@ -438,6 +450,7 @@ def _fit_batch(
     """
     n = N_PARAMS
     ws = np.empty((4 * n + 7, n))
+    W = np.empty((patches.shape[1], patches.shape[2]))
     e = np.empty(n)
     col = np.empty(n)
     for c in range(patches.shape[0]):
@@ -447,7 +460,7 @@ def _fit_batch(
         p = params[c]
         if cold[c]:
             _cold_start(patch, ox, oy, p[0], p[1], p)
-        status, chi2, ssr, npix, evals = _lm_fit_one(patch, ox, oy, p, max_iter, noise[c], censor[c], ws)
+        status, chi2, ssr, npix, evals = _lm_fit_one(patch, ox, oy, p, max_iter, noise[c], censor[c], ws, W)
         # covariance of (cx, cy): columns 0 and 1 of H^-1
         H = ws[0:n]
         L = ws[3 * n : 4 * n]
@@ -490,16 +503,16 @@ def _normalise(params: F64) -> tuple[F64, NDArray[np.int64]]:
     th2 = p[:, 3].copy()
     swap = np.abs(np.cos(th1)) < np.abs(np.cos(th2))
     th1[swap], th2[swap] = p[swap, 3], p[swap, 2]
-    a = p[:, 5].copy()
-    # theta1 into (-pi/2, pi/2]
+    # theta1 into (-pi/2, pi/2], theta2 into (-pi, 0]; each half-turn of an edge flips the sign of the amplitude
     k1 = np.ceil((th1 - np.pi / 2) / np.pi)
     th1 = th1 - k1 * np.pi
-    a = np.where(np.mod(k1, 2) != 0, -a, a)
-    # theta2 into (-pi, 0]
     k2 = np.ceil(th2 / np.pi)
     th2 = th2 - k2 * np.pi
-    a = np.where(np.mod(k2, 2) != 0, -a, a)
-    p[:, 2], p[:, 3], p[:, 5] = th1, th2, a
+    flip = np.where(np.mod(k1 + k2, 2) != 0, -1.0, 1.0)
+    p[:, 2], p[:, 3] = th1, th2
+    p[:, 5] *= flip
+    p[:, 9:11] *= flip[:, None]
+    a = p[:, 5]
     pol = np.where(a > 0, 1, np.where(a < 0, -1, 0)).astype(np.int64)
     return p, pol
 
@@ -667,47 +680,41 @@ def noise_model_from_fit(fit: CornerFit, *, min_read_var_dn2: float = 1e-12) -> 
     return (read, gain)
 
 
-def censor_levels(image: NDArray[np.generic]) -> tuple[float, float]:
-    """Clipping levels ``(lo, hi)`` of an image: pixels at or beyond them are left out of the corner fit.
+def full_scale_dn(dtype: np.dtype | type, max_value: float) -> float:
+    """Full scale (saturation code) of an image of ``dtype`` whose largest value is ``max_value``.
 
-    Integer images: 0 and the saturation code (255 for uint8; for uint16 the largest value when it is
-    ``2**k - 1`` for k in 10, 12, 14, 16, i.e. a 10-, 12-, 14- or 16-bit sensor clipped). Float images: 0.0 when
-    the image holds exact zeros, and its maximum when that is 1.0 or ``2**k - 1`` (clipped); else unbounded.
+    uint8: 255. Other integers: the smallest ``2**k - 1`` (k = 10, 12, 14, 16) that holds ``max_value`` (a 10-,
+    12-, 14- or 16-bit sensor in a 16-bit container). Floats: 1.0 when ``max_value <= 1`` (normalised images),
+    255 when within [0, 255] (8-bit DN), else as for integers. Thresholds given in 8-bit DN scale with
+    ``full_scale_dn / 255``; pixels at 0 or at full scale are clipped and left out of the fit (``censor_dn``).
     """
-    img = np.asarray(image)
-    if img.size == 0:
-        return (-math.inf, math.inf)
-    mx = float(img.max())
-    mn = float(img.min())
-    if img.dtype == np.uint8:
-        return (0.0, 255.0)
-    clipped_hi = mx == 1.0 or any(mx == float(2**k - 1) for k in (8, 10, 12, 14, 16))
-    hi = mx if clipped_hi else math.inf
-    if np.issubdtype(img.dtype, np.integer):
-        return (0.0, hi)
-    return (0.0 if mn == 0.0 else -math.inf, hi)
-
-
-def dn_scale(image: NDArray[np.generic]) -> float:
-    """Full scale of an image over 255: thresholds given in 8-bit DN are multiplied by this.
-
-    uint8: 1. uint16 (and float images above 255): the smallest ``2**k - 1`` (k = 10, 12, 14, 16) that holds the
-    image maximum, over 255 (so a 12-bit image gives 16.06). Float images with values in [0, 1]: 1/255;
-    float images within [0, 255]: 1 (already DN).
-    """
-    img = np.asarray(image)
-    if img.dtype == np.uint8 or img.size == 0:
-        return 1.0
-    mx = float(np.nanmax(img)) if np.issubdtype(img.dtype, np.floating) else float(img.max())
-    if np.issubdtype(img.dtype, np.floating):
+    dt = np.dtype(dtype)
+    if dt == np.uint8:
+        return 255.0
+    mx = float(max_value) if math.isfinite(float(max_value)) else 0.0
+    if np.issubdtype(dt, np.floating):
         if mx <= 1.0:
-            return 1.0 / 255.0
-        if mx <= 255.0:
             return 1.0
+        if mx <= 255.0:
+            return 255.0
     for k in (10, 12, 14, 16):
         if mx <= 2**k - 1:
-            return (2**k - 1) / 255.0
-    return max(mx, 1.0) / 255.0
+            return float(2**k - 1)
+    return mx
+
+
+def image_full_scale_dn(image: NDArray[np.generic]) -> float:
+    """:func:`full_scale_dn` of an image (its maximum over every 4th row and column)."""
+    img = np.asarray(image)
+    if img.dtype == np.uint8 or img.size == 0:
+        return 255.0
+    sub = img if img.size <= 65536 else img[::4, ::4]
+    if np.issubdtype(img.dtype, np.floating):
+        finite = sub[np.isfinite(sub)]
+        mx = float(finite.max()) if finite.size else 0.0
+    else:
+        mx = float(sub.max())
+    return full_scale_dn(img.dtype, mx)
 
 
 def _cut_patches(
@@ -736,6 +743,8 @@ def fit_xcorners(
     init: CornerFit | None = None,
     max_iter: int = 8,
     origin_xy_px: tuple[int, int] = (0, 0),
+    noise_model: tuple[float, float] | str | None = None,
+    full_scale: float | None = None,
 ) -> CornerFit:
     """Localise N X-corners to sub-pixel accuracy by a batched ML fit of the blurred-corner model.
 
@@ -748,6 +757,10 @@ def fit_xcorners(
     init : previous frame's result for the same corners (warm start: 2-3 evaluations instead of 5-10).
     max_iter : maximum number of Levenberg-Marquardt steps per corner.
     origin_xy_px : full-image coordinates of ``image[0, 0]``.
+    noise_model : ``(read variance, shot-noise gain)`` for a weighted fit, ``"auto"`` to estimate it from a
+        first unweighted fit (:func:`noise_model_from_fit`) and refit weighted, or None (unweighted).
+    full_scale : the image's full scale (:func:`full_scale_dn`); from its dtype and values when None. Sets the
+        contrast floor (``MIN_CONTRAST_DN`` at 8 bits, scaled) and the clipped levels left out of the fit.
 
     Returns
     -------
@@ -774,7 +787,12 @@ def fit_xcorners(
     origins = _window_origin(safe, R)
     patches, valid = _cut_patches(img, origins, size, (int(origin_xy_px[0]), int(origin_xy_px[1])))
     valid &= finite
-    fit = fit_xcorner_patches(patches, origins, guesses, init=init, max_iter=max_iter, valid=valid)
+    fs = image_full_scale_dn(img) if full_scale is None else float(full_scale)
+    kw = dict(censor_dn=(0.0, fs), min_contrast_dn=MIN_CONTRAST_DN * fs / 255.0)
+    weights = None if isinstance(noise_model, str) else noise_model
+    fit = fit_xcorner_patches(
+        patches, origins, guesses, init=init, max_iter=max_iter, valid=valid, noise_model=weights, **kw
+    )
     # one recentring pass for fits that ended far from their window centre
     centre = origins + R
     off = np.abs(fit.xy_px - centre)
@@ -783,9 +801,18 @@ def fit_xcorners(
         g2 = fit.xy_px[redo]
         o2 = _window_origin(g2, R)
         p2, v2 = _cut_patches(img, o2, size, (int(origin_xy_px[0]), int(origin_xy_px[1])))
-        f2 = fit_xcorner_patches(p2, o2, g2, init=fit.take(redo), max_iter=max_iter, valid=v2)
+        f2 = fit_xcorner_patches(
+            p2, o2, g2, init=fit.take(redo), max_iter=max_iter, valid=v2, noise_model=weights, **kw
+        )
         for name in CornerFit.__dataclass_fields__:
             getattr(fit, name)[redo] = getattr(f2, name)
+    if noise_model == "auto":
+        est = noise_model_from_fit(fit)
+        if est is not None:
+            o3 = np.where(fit.converged[:, None], _window_origin(np.nan_to_num(fit.xy_px), R), origins)
+            p3, v3 = _cut_patches(img, o3, size, (int(origin_xy_px[0]), int(origin_xy_px[1])))
+            g3 = np.where(fit.converged[:, None], fit.xy_px, guesses)
+            fit = fit_xcorner_patches(p3, o3, g3, init=fit, max_iter=max_iter, valid=v3 & finite, noise_model=est, **kw)
     return fit
 
 
