@@ -4,7 +4,9 @@ Runs the same cores as the live services (:class:`bridgecam.app.pipeline.Measure
 (an image folder in frame order, or a video file) and writes Parquet files into OUTDIR:
 ``displacements.parquet``, ``corners.parquet``, ``motion.parquet``, ``events.parquet`` (the column sets of the
 ``displacements``, ``corners``, ``motion`` and ``events`` message schemas, ``docs/storage.md``).
-Unreadable frames are counted, logged and recorded as events; they never stop the run.
+Unreadable frames and frames of the wrong size or pixel type (anything but 8/16-bit integer or float mono/BGR)
+are counted, logged and recorded as events; they never stop the run. 16-bit and float frames are measured, with
+the contrast thresholds scaled to their full scale.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ import pyarrow.parquet as pq
 
 from bridgecam.app.pipeline import MeasurementPipeline
 from bridgecam.capture.sources import BadFrame, Frame, SourceError, folder_frames, video_frames
-from bridgecam.detect.frameview import FrameShapeError, FullFrame
+from bridgecam.detect.frameview import FrameError, FullFrame
 from bridgecam.schemas import messages
 from bridgecam.schemas.site import SiteConfig, SiteConfigError, load_site
 
@@ -124,7 +126,7 @@ def process(
             continue
         try:
             obs, result = pipe.step(FullFrame(item.image), item.seq, item.t_capture_ns)
-        except FrameShapeError as exc:
+        except FrameError as exc:  # wrong size, channels or pixel type: rejected and counted, never the end of the run
             n_bad += 1
             reject(item, str(exc))
             continue

@@ -188,3 +188,37 @@ def test_corrupt_frames_give_lost_not_exceptions():
     img, truth = _frame([np.zeros(2), np.zeros(2)], rng)
     fo = tr.process(img, 9, 0)
     assert fo.targets["T1"].status is TargetStatus.OK and _err(fo.targets["T1"], truth[1]) < 0.03
+
+
+@pytest.mark.parametrize("bits", [10, 12, 16, 0], ids=["10-bit", "12-bit", "16-bit", "float-0-1"])
+def test_10_12_16_bit_and_float_frames_are_acquired_and_tracked(bits):
+    """Contrast thresholds are in 8-bit DN and scale with the frames' full scale: no silent NOT_ACQUIRED."""
+    from bridgecam.sim.optics import Sensor
+
+    rng = np.random.default_rng(9)
+    sensor = Sensor(bits=bits, read_noise_dn=2.0)
+    tr = Tracker(_site())
+    for seq in range(3):
+        boards = [board_facing(c, SQUARE, black_dn=30, white_dn=220, blur_sigma_px=1.0) for c in CENTRES]
+        img = sensor.expose(render((H, W), boards, quantize=False), rng)
+        fo = tr.process(img, seq, 0)
+        for k, b in enumerate(boards):
+            o = fo.targets[f"T{k}"]
+            assert o.status is TargetStatus.OK, (bits, seq, o.status)
+            assert _err(o, b.inner_corners_px()) < 0.03
+    assert tr.dn_scale == pytest.approx(1 / 255 if bits == 0 else (2**bits - 1) / 255)
+
+
+def test_contrast_threshold_of_a_float_frame_is_in_8_bit_units():
+    """A float frame in [0, 1] with a 10-DN-equivalent contrast is below min_contrast_dn = 15 (8-bit DN)."""
+    from bridgecam.sim.optics import Sensor
+
+    rng = np.random.default_rng(10)
+    boards = [board_facing(c, SQUARE, black_dn=110, white_dn=122, blur_sigma_px=1.0) for c in CENTRES]
+    img = Sensor(bits=0, read_noise_dn=0.3).expose(render((H, W), boards, quantize=False), rng)
+    tr = Tracker(_site(min_contrast_dn=8.0))
+    fo = tr.process(img, 0, 0)
+    assert all(o.status is TargetStatus.OK for o in fo.targets.values())
+    tr2 = Tracker(_site(min_contrast_dn=20.0))
+    fo2 = tr2.process(img, 0, 0)
+    assert all(o.status is not TargetStatus.OK for o in fo2.targets.values())

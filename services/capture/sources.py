@@ -8,6 +8,7 @@ cannot be read (corrupt or truncated file, a camera read failure) is not silentl
 from __future__ import annotations
 
 import logging
+import re
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -57,12 +58,17 @@ def to_mono(image: NDArray[Any]) -> NDArray[Any]:
     raise ValueError(f"unsupported image shape {image.shape}")
 
 
+def natural_key(name: str) -> tuple[tuple[int, int | str], ...]:
+    """Sort key that orders the digit runs of a name by value: ``frame_2`` before ``frame_10``."""
+    return tuple((0, int(t)) if t.isdigit() else (1, t) for t in re.split(r"(\d+)", name) if t != "")
+
+
 def folder_frames(path: str | Path, fps: float, start_seq: int = 0, t0_ns: int = 0) -> Iterator[Frame | BadFrame]:
-    """Images of a folder in name order; capture time = t0 + seq / fps."""
+    """Images of a folder in natural name order (``frame_2`` before ``frame_10``); capture time = t0 + seq / fps."""
     root = Path(path)
     if not root.is_dir():
         raise SourceError(f"image folder {root} does not exist")
-    files = sorted(p for p in root.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    files = sorted((p for p in root.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES), key=lambda p: natural_key(p.name))
     if not files:
         raise SourceError(f"image folder {root} holds no images ({', '.join(IMAGE_SUFFIXES)})")
     period_ns = int(round(1e9 / fps))
@@ -85,13 +91,18 @@ def folder_frames(path: str | Path, fps: float, start_seq: int = 0, t0_ns: int =
 
 
 def video_frames(path: str, fps: float | None = None, start_seq: int = 0, t0_ns: int = 0) -> Iterator[Frame | BadFrame]:
-    """Frames of a video file; capture time from the container's timestamps when it has them."""
+    """Frames of a video file; capture time from the container's time stamps (``CAP_PROP_POS_MSEC``).
+
+    A container without time stamps falls back to the frame index over the container's frame rate, then over
+    ``fps`` (the site's).
+    """
     if not Path(path).exists():
         raise SourceError(f"video file {path} does not exist")
     cap = cv2.VideoCapture(path)
     if not cap.isOpened():
         raise SourceError(f"cannot open video {path}")
-    rate = fps or cap.get(cv2.CAP_PROP_FPS) or 30.0
+    container_fps = cap.get(cv2.CAP_PROP_FPS)
+    rate = container_fps if container_fps and container_fps > 0 else (fps or 30.0)
     k = 0
     try:
         while True:

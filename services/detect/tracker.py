@@ -19,8 +19,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from bridgecam.detect.acquire import acquire_target, find_all_targets
-from bridgecam.detect.frameview import FrameShapeError, FrameView, FullFrame
-from bridgecam.detect.xcorner import CornerFit, auto_half_window_px, fit_xcorner_patches
+from bridgecam.detect.frameview import FrameShapeError, FrameView, FullFrame, RoiFrame
+from bridgecam.detect.xcorner import (
+    MIN_CONTRAST_DN,
+    CornerFit,
+    auto_half_window_px,
+    fit_xcorner_patches,
+    image_full_scale_dn,
+    noise_model_from_fit,
+)
 from bridgecam.schemas.site import SiteConfig, TargetConfig
 from bridgecam.schemas.types import FrameObservations, TargetObservation, TargetStatus
 
@@ -32,6 +39,7 @@ MAX_BASELINE_TURN_RAD = math.radians(10.0)  # baseline direction change vs the r
 APPROX_SEARCH_HALF_PX = 300  # half-size of the first search around approx_xy_px when no region is configured
 MAX_LOCATED_SIGMA_PX = 1.0  # a fit with a larger uncertainty is not a located corner at all
 _VELOCITY_GAIN = 0.7  # weight of the newest velocity measurement (alpha-beta style smoothing)
+_NOISE_GAIN = 0.1  # weight of the newest frame in the running level-dependent noise estimate
 
 
 @dataclass
@@ -79,6 +87,10 @@ class Tracker:
         self.shape_hw = (int(site.camera.height_px), int(site.camera.width_px))
         self.detect = site.detect
         self._tracks: dict[str, _Track] = {t.id: _Track(cfg=t) for t in site.targets}
+        self._full_scale: float | None = None  # full scale of the current frames (bit depth), DN
+        self._full_scale_by_dtype: dict[str, float] = {}  # latched per pixel type
+        self._dtype: str | None = None
+        self._noise: tuple[float, float] | None = None  # running (read variance, shot gain) for the weighted fit
 
     # ------------------------------------------------------------------ public API
     def process(self, frame: FrameView | NDArray[np.generic], seq: int, t_capture_ns: int) -> FrameObservations:
@@ -104,6 +116,7 @@ class Tracker:
                 f"frame is {frame.shape_hw[1]}x{frame.shape_hw[0]} px but camera "
                 f"'{self.site.camera.id}' is {self.shape_hw[1]}x{self.shape_hw[0]} px"
             )
+        self._update_full_scale(frame)
         obs: dict[str, TargetObservation] = {}
         tracked = [tr for tr in self._tracks.values() if tr.tracking]
         self._track_batch(frame, seq, tracked, obs)
@@ -142,6 +155,55 @@ class Tracker:
         return {tid: tr.status.name for tid, tr in self._tracks.items()}
 
     # ------------------------------------------------------------------ internals
+    def _update_full_scale(self, frame: FrameView) -> None:
+        """Latch the frames' full scale (8-bit, 10/12/16-bit, float in [0, 1]) from the pixel type and values.
+
+        The largest full scale seen so far per pixel type is kept (a dark frame does not lower it). When the
+        pixel type changes, the warm starts and the noise estimate (in the old units) are dropped.
+        """
+        if isinstance(frame, FullFrame):
+            arrays = [frame.image]
+        elif isinstance(frame, RoiFrame):
+            arrays = [a for _, _, a in frame.crops]
+        else:
+            arrays = []
+        if not arrays:
+            return
+        dtype = arrays[0].dtype.str
+        fs = max(image_full_scale_dn(a) for a in arrays)
+        if dtype != self._dtype:
+            if self._dtype is not None:
+                log.info("pixel type changed from %s to %s", self._dtype, dtype)
+                self._noise = None
+                for tr in self._tracks.values():
+                    tr.fit = None
+            self._dtype = dtype
+        self._full_scale_by_dtype[dtype] = max(self._full_scale_by_dtype.get(dtype, 0.0), fs)
+        self._full_scale = self._full_scale_by_dtype[dtype]
+
+    @property
+    def dn_scale(self) -> float:
+        """Factor from the configured 8-bit DN thresholds to the frames' units (1 for 8-bit, 1/255 for [0, 1])."""
+        return (255.0 if self._full_scale is None else self._full_scale) / 255.0
+
+    def _fit_kw(self) -> dict[str, object]:
+        fs = 255.0 if self._full_scale is None else self._full_scale
+        return {
+            "censor_dn": (0.0, fs),
+            "min_contrast_dn": MIN_CONTRAST_DN * self.dn_scale,
+            "noise_model": self._noise,
+        }
+
+    def _update_noise(self, fit: CornerFit) -> None:
+        est = noise_model_from_fit(fit)
+        if est is None:
+            return
+        if self._noise is None:
+            self._noise = est
+        else:
+            k = _NOISE_GAIN
+            self._noise = ((1 - k) * self._noise[0] + k * est[0], (1 - k) * self._noise[1] + k * est[1])
+
     def _half_window(self, spacing_px: float) -> int:
         if self.detect.half_window_px is not None:
             return int(self.detect.half_window_px)
@@ -188,7 +250,10 @@ class Tracker:
                         valid[i] = True
                     else:
                         patches[i] = 0.0
-            fit = fit_xcorner_patches(patches, origins, guesses, init=CornerFit.concatenate(inits), valid=valid)
+            fit = fit_xcorner_patches(
+                patches, origins, guesses, init=CornerFit.concatenate(inits), valid=valid, **self._fit_kw()
+            )
+            self._update_noise(fit)
             for k, (tr, pred) in enumerate(items):
                 f = fit.take([2 * k, 2 * k + 1])
                 if self._consistent(tr, f, pred):
@@ -202,7 +267,7 @@ class Tracker:
             return False
         # a flat (occluded) window can "converge" to a vanishing corner: demand a real contrast and a finite,
         # sub-pixel uncertainty (DOUBTFUL is for located corners of poor quality, not for absent ones)
-        if np.any(f.contrast_dn < 0.5 * self.detect.min_contrast_dn):
+        if np.any(f.contrast_dn < 0.5 * self.detect.min_contrast_dn * self.dn_scale):
             return False
         if not np.all(f.sigma_xy_px < MAX_LOCATED_SIGMA_PX):
             return False
@@ -234,7 +299,7 @@ class Tracker:
             if got is not None and got[0].shape == (size, size):
                 patches[c] = got[0]
                 valid[c] = True
-        fit = fit_xcorner_patches(patches, origins, corners, init=init, max_iter=20, valid=valid)
+        fit = fit_xcorner_patches(patches, origins, corners, init=init, max_iter=20, valid=valid, **self._fit_kw())
         # recentre once if the fit moved off its window centre (acquisition positions are rough)
         if np.all(fit.converged) and np.any(np.abs(fit.xy_px - (origins + R)) > 1.0):
             return self._fit_region_once(frame, fit, R)
@@ -250,7 +315,7 @@ class Tracker:
             if got is not None and got[0].shape == (size, size):
                 patches[c] = got[0]
                 valid[c] = True
-        return fit_xcorner_patches(patches, origins, prev.xy_px, init=prev, max_iter=20, valid=valid)
+        return fit_xcorner_patches(patches, origins, prev.xy_px, init=prev, max_iter=20, valid=valid, **self._fit_kw())
 
     def _acquire_in(
         self, frame: FrameView, tr: _Track, region: tuple[int, int, int, int], approx: F64 | None
@@ -266,7 +331,7 @@ class Tracker:
             None,
             None if approx is None else (float(approx[0]), float(approx[1])),
             origin_xy_px=origin,
-            min_contrast_dn=self.detect.min_contrast_dn,
+            min_contrast_dn=self.detect.min_contrast_dn * self.dn_scale,
             refine=False,
         )
         if corners is None:
@@ -339,7 +404,7 @@ class Tracker:
         if got is None:
             return
         img, origin = got
-        found = find_all_targets(img, None, min_contrast_dn=self.detect.min_contrast_dn, refine=False)
+        found = find_all_targets(img, None, min_contrast_dn=self.detect.min_contrast_dn * self.dn_scale, refine=False)
         taken = [tr.corners for tr in self._tracks.values() if tr.corners is not None and tr.cfg.id in obs]
         free: list[F64] = []
         for c in found:
@@ -377,7 +442,8 @@ class Tracker:
         tr.fit = f
         tr.search_region = None
         doubtful = bool(
-            np.any(f.contrast_dn < self.detect.min_contrast_dn) or np.any(f.sigma_xy_px > self.detect.max_sigma_px)
+            np.any(f.contrast_dn < self.detect.min_contrast_dn * self.dn_scale)
+            or np.any(f.sigma_xy_px > self.detect.max_sigma_px)
         )
         tr.status = TargetStatus.DOUBTFUL if doubtful else TargetStatus.OK
         obs[tr.cfg.id] = TargetObservation(
