@@ -399,6 +399,211 @@ def tracker_speed(rng, n_frames: int = 150) -> dict:
     return res
 
 
+# ------------------------------------------------------------------------------------------------- part d
+D_SHAPE = (130, 200)  # one board of 60 px squares per rendered crop
+D_SQUARE_PX = 60.0
+D_ORIGIN = (1800.0, 900.0)  # the crop's place in a 4096 x 2160 frame (vignetting is about the frame centre)
+D_CORNER_ORIGIN = (3600.0, 1800.0)  # a crop near the frame's corner (strongest vignetting gradient)
+RMS_OVER_CRB_LIMIT = 1.5
+BIAS_LIMIT_PX = 0.002
+
+
+def _d_conditions():
+    """(name, optics, sensor, board kwargs, origin, post) per model-mismatch condition; post: "jpeg90" / "h264"."""
+    from bridgecam.sim.optics import PSF, Optics, Sensor
+
+    s8 = Sensor(bits=8, read_noise_dn=2.0)
+    ang = math.radians(35.0)
+
+    def grad(dn_per_px):  # DN/px across the window at its mean level (125 DN)
+        return (dn_per_px / 125.0 * math.cos(ang), dn_per_px / 125.0 * math.sin(ang))
+
+    c = []
+    c.append(("reference (Gaussian PSF, 8 bit)", Optics(), s8, {}, D_ORIGIN, None))
+    for g in (0.1, 0.2):
+        o = Optics(
+            illumination_gradient_per_px=grad(g), illumination_origin_xy_px=(D_ORIGIN[0] + 100, D_ORIGIN[1] + 65)
+        )
+        c.append((f"illumination gradient {g} DN/px", o, s8, {}, D_ORIGIN, None))
+    c.append(("vignetting 50 % at the frame corner", Optics(vignetting=0.5), s8, {}, D_CORNER_ORIGIN, None))
+    c.append(("defocus disk r = 2 px", Optics(psf=PSF.defocus_disk(2.0, n_rings=3)), s8, {}, D_ORIGIN, None))
+    c.append(("astigmatism +1 px along x", Optics(psf=PSF.astigmatic(1.0, 0.0)), s8, {}, D_ORIGIN, None))
+    c.append(("astigmatism +1 px at 45 deg", Optics(psf=PSF.astigmatic(1.0, 45.0)), s8, {}, D_ORIGIN, None))
+    c.append(("motion blur 3 px along x", Optics(psf=PSF.motion(3.0, 0.0)), s8, {}, D_ORIGIN, None))
+    c.append(("saturation (white 320 DN -> 255)", Optics(), s8, {"white": 320.0}, D_ORIGIN, None))
+    for bits in (10, 12, 16):
+        c.append((f"{bits}-bit data", Optics(), Sensor(bits=bits, read_noise_dn=2.0), {}, D_ORIGIN, None))
+    c.append(("float image in [0, 1]", Optics(), Sensor(bits=0, read_noise_dn=2.0), {}, D_ORIGIN, None))
+    shot = Sensor(bits=8, read_noise_dn=0.5, shot_noise_gain=0.5)
+    c.append(("shot noise (gain 0.5 DN, read 0.5 DN)", Optics(), shot, {}, D_ORIGIN, None))
+    c.append(("JPEG quality 90 (no limit)", Optics(), s8, {}, D_ORIGIN, "jpeg90"))
+    c.append(("H.264 video (no limit)", Optics(), s8, {}, D_ORIGIN, "h264"))
+    return c
+
+
+def _h264_writer(path: str, size_wh: tuple[int, int]):
+    """An OpenCV H.264 VideoWriter, or None when this OpenCV build has no H.264 encoder."""
+    for fourcc in ("avc1", "H264", "X264"):
+        w = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*fourcc), 30.0, size_wh, False)
+        if w.isOpened():
+            return w
+        w.release()
+    return None
+
+
+def _d_board(centre, angle_deg, skew_deg=0.0, white=220.0, black=30.0, blur=1.0):
+    return board_facing(
+        centre, D_SQUARE_PX, angle_deg=angle_deg, skew_deg=skew_deg, black_dn=black, white_dn=white, blur_sigma_px=blur
+    )
+
+
+def _d_crb(centre, angle_deg, white, optics, sensor, origin, R):
+    """Per-axis CRB (2 corners, 2 axes) px, with the nuisance parameters known and unknown.
+
+    Fisher information of the exact optics render over each corner's window, from central differences in the
+    position (x, y) and, for the nuisance version, in black, white, blur, rotation and skew; the sensor's
+    level-dependent variance (read + shot + 1/12 quantisation); clipped pixels carry no information.
+    Returns ``(crb_known (2, 2), crb_nuisance (2, 2))``.
+    """
+    from bridgecam.sim.optics import render_optics
+
+    base = dict(centre=np.asarray(centre, float), angle_deg=angle_deg, skew_deg=0.0, white=white, black=30.0, blur=1.0)
+    steps = {"x": 1e-3, "y": 1e-3, "black": 0.05, "white": 0.05, "blur": 1e-3, "angle_deg": 1e-3, "skew_deg": 1e-3}
+
+    def rend(name, h):
+        kw = dict(base)
+        if name == "x":
+            kw["centre"] = kw["centre"] + (h, 0.0)
+        elif name == "y":
+            kw["centre"] = kw["centre"] + (0.0, h)
+        else:
+            kw[name] = kw[name] + h
+        return render_optics(D_SHAPE, [_d_board(**kw)], optics, origin_xy_px=origin)
+
+    k = (1.0 / 255.0) if sensor.bits == 0 else sensor.full_scale / 255.0
+    board = _d_board(**base)
+    I0 = render_optics(D_SHAPE, [board], optics, origin_xy_px=origin)
+    G = {n: (rend(n, h) - rend(n, -h)) / (2 * h) * k for n, h in steps.items()}
+    var = sensor.variance_out(I0)
+    live = (I0 * k < sensor.full_scale) & (I0 > 0)
+    known, nuis = [], []
+    for c in board.inner_corners_px():
+        x0 = int(np.rint(c[0])) - R - int(origin[0])
+        y0 = int(np.rint(c[1])) - R - int(origin[1])
+        sl = (slice(y0, y0 + 2 * R + 1), slice(x0, x0 + 2 * R + 1))
+        w = np.where(live[sl], 1.0 / var[sl], 0.0).ravel()
+        J = np.stack([G[n][sl].ravel() for n in steps], axis=1)
+        F = J.T @ (J * w[:, None])
+        known.append(np.sqrt(np.diag(np.linalg.inv(F[:2, :2]))))
+        nuis.append(np.sqrt(np.diag(np.linalg.inv(F))[:2]))
+    return np.array(known), np.array(nuis)
+
+
+def part_d(rng, n_boards, n_frames):
+    """Model mismatch: RMS / CRB, bias and coverage per condition against the exact rendered truth."""
+    from bridgecam.sim.optics import render_optics
+
+    R = auto_half_window_px(D_SQUARE_PX)
+    rows = []
+    h264_note = None
+    for name, optics, sensor, bkw, origin, post in _d_conditions():
+        errs, crbs, crbs_n, sys_errs, n_total, n_ok = [], [], [], [], 0, 0
+        t0 = time.perf_counter()
+        writer = None
+        tmp = None
+        if post == "h264":
+            tmp = tempfile.TemporaryDirectory()
+            writer = _h264_writer(str(Path(tmp.name) / "v.mp4"), (D_SHAPE[1], D_SHAPE[0]))
+            if writer is None:
+                h264_note = "this OpenCV build has no H.264 encoder (VideoWriter avc1/H264/X264 do not open)"
+                rows.append({"condition": name, "skipped": h264_note, "limit": False})
+                tmp.cleanup()
+                continue
+        for _ in range(n_boards):
+            centre = np.array(origin) + (100.0, 65.0) + rng.uniform(-0.5, 0.5, 2)
+            angle = rng.uniform(-3.0, 3.0)
+            white = bkw.get("white", 220.0)
+            board = _d_board(centre, angle, white=white)
+            irr = render_optics(D_SHAPE, [board], optics, origin_xy_px=origin)
+            truth = board.inner_corners_px()
+            ck, cn = _d_crb(centre, angle, white, optics, sensor, origin, R)
+            crbs.append(ck)
+            crbs_n.append(cn)
+            # systematic error: the noise-free irradiance through the sensor's scale and clipping, not rounded
+            k = (1 / 255.0) if sensor.bits == 0 else sensor.full_scale / 255.0
+            clean = np.clip(irr * k, 0, sensor.full_scale)
+            o_px = (int(origin[0]), int(origin[1]))
+            f0 = fit_xcorners(clean, truth, R, origin_xy_px=o_px, full_scale=sensor.full_scale)
+            sys_errs.append(f0.xy_px - truth)
+            for _ in range(n_frames):
+                img = sensor.expose(irr, rng)
+                if post == "jpeg90":
+                    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 90])
+                    img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+                guess = truth + rng.uniform(-1.0, 1.0, truth.shape)
+                fit = fit_xcorners(img, guess, R, origin_xy_px=(int(origin[0]), int(origin[1])), noise_model="auto")
+                n_total += 2
+                n_ok += int(np.sum(fit.converged))
+                errs.append(fit.xy_px - truth)
+        e = np.concatenate(errs)
+        ok = np.all(np.isfinite(e), axis=1)
+        rms = float(np.sqrt(np.mean(e[ok] ** 2)))
+        crb = float(np.sqrt(np.mean(np.square(crbs))))
+        crb_n = float(np.sqrt(np.mean(np.square(crbs_n))))
+        bias = np.mean(e[ok], axis=0)
+        sys_e = np.concatenate(sys_errs)
+        sys_max = float(np.nanmax(np.abs(sys_e))) if np.any(np.isfinite(sys_e)) else float("nan")
+        limit = post is None
+        rows.append(
+            {
+                "condition": name,
+                "rms_axis_px": rms,
+                "crb_axis_px": crb,
+                "crb_nuisance_axis_px": crb_n,
+                "ratio_to_crb": rms / crb_n,
+                "systematic_max_abs_px": sys_max,
+                "bias_xy_px": [float(v) for v in bias],
+                "bias_se_px": rms / math.sqrt(max(int(ok.sum()), 1)),
+                "coverage": n_ok / max(n_total, 1),
+                "n_corners": n_total,
+                "limit": limit,
+                "pass": bool(rms / crb_n <= RMS_OVER_CRB_LIMIT and sys_max <= BIAS_LIMIT_PX) if limit else None,
+                "seconds": time.perf_counter() - t0,
+            }
+        )
+    return {"R": R, "rows": rows, "n_boards": n_boards, "n_frames": n_frames, "h264": h264_note}
+
+
+def format_part_d(d: dict) -> str:
+    lines = [
+        f"\n(d) model mismatch (sim/optics.py), exact rendered truth; 60 px squares, R = {d['R']}, read noise 2 DN "
+        f"(8-bit units), blur 1 px; {d['n_boards']} boards x {d['n_frames']} frames x 2 corners per condition; "
+        f"weighted fit with the noise estimated from the data (noise_model='auto'). Limits: RMS <= "
+        f"{RMS_OVER_CRB_LIMIT} x CRB, |bias| <= {BIAS_LIMIT_PX} px",
+        f"{'condition':40s} {'rms/axis':>9s} {'CRB':>8s} {'CRB_nui':>8s} {'ratio':>6s} {'sys|max|':>8s} "
+        f"{'bias x':>8s} {'bias y':>8s} {'(se)':>7s} {'cover':>6s} result",
+    ]
+    for r in d["rows"]:
+        if "skipped" in r:
+            lines.append(f"{r['condition']:40s} not measured: {r['skipped']}")
+            continue
+        res = "PASS" if r["pass"] else ("FAIL" if r["limit"] else "(no limit)")
+        lines.append(
+            f"{r['condition']:40s} {r['rms_axis_px']:9.5f} {r['crb_axis_px']:8.5f} {r['crb_nuisance_axis_px']:8.5f} "
+            f"{r['ratio_to_crb']:6.2f} {r['systematic_max_abs_px']:8.5f} {r['bias_xy_px'][0]:+8.5f} {r['bias_xy_px'][1]:+8.5f} {r['bias_se_px']:7.5f} "
+            f"{100 * r['coverage']:5.1f}% {res}"
+        )
+    lines += [
+        "    CRB: Fisher information of the exact render (finite differences) with the sensor's variance (read + shot",
+        "    + 1/12 DN^2 quantisation), clipped pixels excluded; CRB with the position alone unknown, CRB_nui with black,",
+        "    white, blur, rotation and skew unknown too (the bound for a detector that does not know them; the two agree",
+        "    unless clipping breaks the corner's symmetry). ratio = rms / CRB_nui. sys|max| = largest error on the",
+        "    noise-free image (scaled and clipped, not rounded): the model-mismatch bias, limit 0.002 px. bias x/y",
+        "    (se) = mean error of the noisy corners and its standard error. JPEG/H.264: CRB of the uncompressed frame.",
+    ]
+    return "\n".join(lines)
+
+
 # ------------------------------------------------------------------------------------------------- main
 def _fmt(v, nd=4):
     return "   -   " if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.{nd}f}"
@@ -452,9 +657,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="fewer samples (smoke run)")
     ap.add_argument("--seed", type=int, default=2024)
     ap.add_argument("--speed", action="store_true", help="only Tracker.process frames/s for 10 targets")
+    ap.add_argument("--mismatch", action="store_true", help="only part (d): model mismatch (optics, sensor)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     rng = np.random.default_rng(args.seed)
+    if args.mismatch:
+        d = part_d(rng, *((2, 4) if args.quick else (6, 8)))
+        print(format_part_d(d))
+        out = OUT.parent / "corners_mismatch.json"
+        out.write_text(json.dumps({"d_mismatch": d, "seed": args.seed, "quick": args.quick}, indent=1, default=float))
+        print(f"\nwrote {out}")
+        return 0
     if args.speed:
         runs = [tracker_speed(rng, 300)["tracker_fps_10_targets"] for _ in range(3)]
         print(

@@ -289,3 +289,30 @@ def find_all_targets(
         if n_expected is not None and len(kept) >= n_expected:
             break
     return [c for _, c in kept]
+
+
+def candidate_pairs(
+    image: NDArray[np.generic],
+    pattern_square_px_hint: float | None,
+    search_region: tuple[int, int, int, int] | None = None,
+    *,
+    origin_xy_px: tuple[int, int] = (0, 0),
+    min_contrast_dn: float = 15.0,
+) -> list[tuple[float, F64]]:
+    """Every verified target in a region: ``[(score_dn, corners (2, 2) full-image px)]``, best first.
+
+    The same detection as :func:`acquire_target` (one scale around the hint, or the octave sweep), without
+    choosing: the caller matches candidates to configured targets (:mod:`.tracker`).
+    """
+    img = _to_float(image)
+    ox, oy = int(origin_xy_px[0]), int(origin_xy_px[1])
+    region = (0, 0, img.shape[1], img.shape[0])
+    if search_region is not None:
+        sx, sy, sw, sh = (int(v) for v in search_region)
+        region = (sx - ox, sy - oy, sw, sh)
+    clipped = clip_region(region, (img.shape[0], img.shape[1]))
+    if clipped is None or clipped[2] - clipped[0] < 8 or clipped[3] - clipped[1] < 8:
+        return []
+    x0, y0, x1, y1 = clipped
+    pairs = _detect_pairs(img[y0:y1, x0:x1], pattern_square_px_hint, min_contrast_dn)
+    return [(score, c + (ox + x0, oy + y0)) for score, c in pairs]

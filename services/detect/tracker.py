@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from bridgecam.detect.acquire import acquire_target, find_all_targets
+from bridgecam.detect.acquire import acquire_target, candidate_pairs, find_all_targets
 from bridgecam.detect.frameview import FrameShapeError, FrameView, FullFrame, RoiFrame
 from bridgecam.detect.xcorner import (
     MIN_CONTRAST_DN,
@@ -37,6 +37,9 @@ log = logging.getLogger(__name__)
 SPACING_TOLERANCE = 0.2  # corner spacing must stay within 20 % of the reference spacing
 MAX_BASELINE_TURN_RAD = math.radians(10.0)  # baseline direction change vs the reference
 APPROX_SEARCH_HALF_PX = 300  # half-size of the first search around approx_xy_px when no region is configured
+APPROX_TOLERANCE_PX = 30.0  # how far an installer's approximate position may be off
+APPROX_GATE_PX = 120.0  # a plate farther than this (or 1.5 spacings) from the approximate position is not the target
+SIZE_TOLERANCE = 0.35  # a plate's corner spacing within +-35 % of the one expected from distance_m
 MAX_LOCATED_SIGMA_PX = 1.0  # a fit with a larger uncertainty is not a located corner at all
 _VELOCITY_GAIN = 0.7  # weight of the newest velocity measurement (alpha-beta style smoothing)
 _NOISE_GAIN = 0.1  # weight of the newest frame in the running level-dependent noise estimate
@@ -90,6 +93,8 @@ class Tracker:
         self._full_scale: float | None = None  # full scale of the current frames (bit depth), DN
         self._full_scale_by_dtype: dict[str, float] = {}  # latched per pixel type
         self._dtype: str | None = None
+        self._focal_px = float(site.camera.focal_length_px)
+        self._reasons: dict[str, str] = {}  # why a target is not acquired
         self._noise: tuple[float, float] | None = None  # running (read variance, shot gain) for the weighted fit
 
     # ------------------------------------------------------------------ public API
@@ -120,9 +125,15 @@ class Tracker:
         obs: dict[str, TargetObservation] = {}
         tracked = [tr for tr in self._tracks.values() if tr.tracking]
         self._track_batch(frame, seq, tracked, obs)
+        pending = []
         for tr in self._tracks.values():
-            if tr.cfg.id not in obs:
+            if tr.cfg.id in obs:
+                continue
+            if tr.status is TargetStatus.NOT_ACQUIRED and tr.corners is None and self._has_hint(tr):
+                pending.append(tr)
+            else:
                 self._search(frame, seq, tr, obs)
+        self._acquire_pending(frame, seq, pending, obs)
         self._auto_acquire(frame, seq, obs)
         for tr in self._tracks.values():
             if tr.cfg.id not in obs:  # not found anywhere
@@ -153,6 +164,132 @@ class Tracker:
     def state(self) -> dict[str, str]:
         """Current status name of every target."""
         return {tid: tr.status.name for tid, tr in self._tracks.items()}
+
+    # ------------------------------------------------------------------ first acquisition (matching)
+    def expected_spacing_px(self, cfg: TargetConfig) -> float | None:
+        """Corner spacing (px) a target should show from its ``distance_m`` and the camera's focal length.
+
+        Plates face the camera (METHOD.md §1): ``f_px * D / distance``; the sensor tilt changes it by a few %.
+        None when the distance is not configured.
+        """
+        if cfg.distance_m is None:
+            return None
+        return self._focal_px * cfg.pattern.corner_spacing_mm / (float(cfg.distance_m) * 1000.0)
+
+    def reasons(self) -> dict[str, str]:
+        """Why each target that is not acquired is not (ambiguous match, no plate of the expected size, ...)."""
+        return dict(self._reasons)
+
+    def _set_reason(self, tr: _Track, reason: str | None) -> None:
+        tid = tr.cfg.id
+        if reason is None:
+            self._reasons.pop(tid, None)
+        elif self._reasons.get(tid) != reason:
+            log.warning("target %s not acquired: %s", tid, reason)
+            self._reasons[tid] = reason
+
+    def _claimed(self, corners: F64, obs: dict[str, TargetObservation], spacing_px: float) -> str | None:
+        """The id of a target located in this frame on (about) the same plate, or None."""
+        for tid, o in obs.items():
+            if o.usable and float(np.min(np.hypot(*(o.corners_xy_px - corners).T))) < 0.5 * spacing_px:
+                return tid
+        return None
+
+    def _plates_for(
+        self, frame: FrameView, tr: _Track, obs: dict[str, TargetObservation]
+    ) -> tuple[list[tuple[float, F64]], str | None]:
+        """Unclaimed plates of a plausible size in a target's search region: ``[(cost_px, corners)]``, best first.
+
+        Cost: distance of the plate centre from the configured approximate position (px); without one, the size
+        mismatch ``|ln(d / d_expected)|`` (or 0 when no distance is configured either).
+        """
+        expected = self.expected_spacing_px(tr.cfg)
+        region = self._search_region(tr)
+        got = frame.get(*region)
+        if got is None or min(got[0].shape) < 16:
+            return [], "search region outside the frame"
+        img, origin = got
+        pairs = candidate_pairs(
+            img, expected, origin_xy_px=origin, min_contrast_dn=self.detect.min_contrast_dn * self.dn_scale
+        )
+        if not pairs:
+            return [], "no target found in the search region"
+        approx = None if tr.cfg.approx_xy_px is None else np.asarray(tr.cfg.approx_xy_px, dtype=np.float64)
+        out: list[tuple[float, F64]] = []
+        n_size = n_near = 0
+        for _score, c in pairs:
+            d = float(np.hypot(*(c[1] - c[0])))
+            size_err = abs(math.log(d / expected)) if expected is not None else 0.0
+            if size_err > math.log(1.0 + SIZE_TOLERANCE):
+                continue
+            n_size += 1
+            cost = float(np.hypot(*(c.mean(axis=0) - approx))) if approx is not None else size_err
+            if approx is not None and cost > max(APPROX_GATE_PX, 1.5 * d):
+                continue  # too far from the configured position to be this target
+            n_near += 1
+            if self._claimed(c, obs, d) is not None:
+                continue
+            out.append((cost, c))
+        out.sort(key=lambda t: t[0])
+        if not out:
+            size = f" ({expected:.0f} px spacing from distance_m)" if expected is not None else ""
+            if n_size == 0:
+                return [], f"no target of the expected size{size} in the search region"
+            if n_near == 0:
+                return [], f"no target of the expected size{size} near the approximate position"
+            return [], "the plate at the approximate position is another target's"
+        return out, None
+
+    def _acquire_pending(
+        self, frame: FrameView, seq: int, pending: list[_Track], obs: dict[str, TargetObservation]
+    ) -> None:
+        """First acquisition of targets with a configured position or region, never a swapped identity.
+
+        Each target's plates are ranked (:meth:`_plates_for`). A target takes its best plate only when the match
+        is clear: with an approximate position, the next plate is at least ``2 * APPROX_TOLERANCE_PX`` farther
+        (installer positions are off by up to ``APPROX_TOLERANCE_PX``); without one, it is the only plate of the
+        expected size in the region; and no other pending target wants the same plate as clearly. Otherwise the
+        target stays NOT_ACQUIRED, with the reason in :meth:`reasons` and the log; a plate claimed by a target
+        acquired in this frame is excluded in the next frame, so a clear neighbour is then taken.
+        """
+        choice: dict[str, tuple[float, F64, bool]] = {}
+        for tr in pending:
+            plates, why = self._plates_for(frame, tr, obs)
+            if not plates:
+                self._set_reason(tr, why)
+                continue
+            cost, c = plates[0]
+            if len(plates) > 1:
+                margin = 2.0 * APPROX_TOLERANCE_PX if tr.cfg.approx_xy_px is not None else math.inf
+                clear = plates[1][0] - cost >= margin
+            else:
+                clear = True
+            if not clear:
+                n = len(plates)
+                what = "approximate position" if tr.cfg.approx_xy_px is not None else "expected size and region"
+                self._set_reason(
+                    tr, f"ambiguous: {n} plates match its {what} (the nearest {plates[1][0] - cost:.0f} px apart)"
+                )
+                continue
+            choice[tr.cfg.id] = (cost, c, clear)
+        for tr in pending:
+            if tr.cfg.id not in choice:
+                continue
+            cost, c, _ = choice[tr.cfg.id]
+            rivals = [
+                tid for tid, (k, c2, _) in choice.items()
+                if tid != tr.cfg.id and float(np.max(np.hypot(*(c2 - c).T))) < 0.5 * float(np.hypot(*(c[1] - c[0])))
+            ]  # fmt: skip
+            if rivals:
+                self._set_reason(tr, f"ambiguous: the same plate is the best match of {', '.join(sorted(rivals))}")
+                continue
+            f = self._fit_region(frame, tr, c, None)
+            if not self._consistent(tr, f, None):
+                self._set_reason(tr, "the corner fit failed on the matched plate")
+                continue
+            self._set_reason(tr, None)
+            log.info("target %s acquired at %s", tr.cfg.id, np.round(f.xy_px, 1).tolist())
+            self._accept(tr, f, seq, obs, jumped=True)
 
     # ------------------------------------------------------------------ internals
     def _update_full_scale(self, frame: FrameView) -> None:
@@ -349,6 +486,8 @@ class Tracker:
         around = pred if tr.corners is None else np.vstack([pred, tr.corners])  # prediction and last position
         region = _bbox_region(around, m, m, self.shape_hw)
         f = self._acquire_in(frame, tr, region, pred.mean(axis=0))
+        if f is not None and self._claimed(f.xy_px, obs, tr.ref_spacing_px) is not None:
+            f = None  # another target's plate: never take over an identity
         if f is None:
             self._set_lost(tr, region, obs)
             return
@@ -380,6 +519,8 @@ class Tracker:
         elif tr.cfg.approx_xy_px is not None:
             approx = np.asarray(tr.cfg.approx_xy_px, dtype=np.float64)
         f = self._acquire_in(frame, tr, region, approx)
+        if f is not None and self._claimed(f.xy_px, obs, float(np.hypot(*(f.xy_px[1] - f.xy_px[0])))) is not None:
+            f = None  # another target's plate: never take over an identity
         if f is None:
             if tr.status is TargetStatus.OUT_OF_IMAGE:
                 obs[tr.cfg.id] = TargetObservation(tr.cfg.id, TargetStatus.OUT_OF_IMAGE)
@@ -415,7 +556,25 @@ class Tracker:
             free.append(c)
         # reading order: left to right by plate columns (one spacing wide), top to bottom within a column
         free.sort(key=lambda c: (round(float(c[:, 0].mean()) / float(np.hypot(*(c[1] - c[0])))), float(c[:, 1].mean())))
-        for tr in pending:
+        sized = [tr for tr in pending if self.expected_spacing_px(tr.cfg) is not None]
+        for tr in sized:  # a configured distance identifies a plate by its size, when only one fits
+            exp = self.expected_spacing_px(tr.cfg)
+            assert exp is not None
+            fits = [
+                k for k, c in enumerate(free)
+                if abs(math.log(float(np.hypot(*(c[1] - c[0]))) / exp)) <= math.log(1.0 + SIZE_TOLERANCE)
+            ]  # fmt: skip
+            if len(fits) != 1:
+                what = "no plate" if not fits else f"{len(fits)} plates"
+                self._set_reason(tr, f"{what} of the expected size ({exp:.0f} px spacing) and no approximate position")
+                continue
+            f = self._fit_region(frame, tr, free[fits[0]], None)
+            if self._consistent(tr, f, None):
+                free.pop(fits[0])
+                self._set_reason(tr, None)
+                self._accept(tr, f, seq, obs, jumped=True)
+        pending = [tr for tr in pending if tr not in sized]
+        for tr in pending:  # no position and no distance: the documented reading-order convention
             for k, c in enumerate(free):
                 f = self._fit_region(frame, tr, c, None)
                 if self._consistent(tr, f, None):
