@@ -486,13 +486,27 @@ def _d_crb(centre, angle_deg, white, optics, sensor, origin, R):
     G = {n: (rend(n, h) - rend(n, -h)) / (2 * h) * k for n, h in steps.items()}
     var = sensor.variance_out(I0)
     live = (I0 * k < sensor.full_scale) & (I0 > 0)
+    # rotation and skew move the corners (they turn about the plate centre): per corner, the derivative about the
+    # corner itself is the one with the corner's own motion removed
+    dc = {}
+    for n in ("angle_deg", "skew_deg"):
+        kw_p, kw_m = dict(base), dict(base)
+        kw_p[n] += steps[n]
+        kw_m[n] -= steps[n]
+        dc[n] = (_d_board(**kw_p).inner_corners_px() - _d_board(**kw_m).inner_corners_px()) / (2 * steps[n])
     known, nuis = [], []
-    for c in board.inner_corners_px():
+    for ci, c in enumerate(board.inner_corners_px()):
         x0 = int(np.rint(c[0])) - R - int(origin[0])
         y0 = int(np.rint(c[1])) - R - int(origin[1])
         sl = (slice(y0, y0 + 2 * R + 1), slice(x0, x0 + 2 * R + 1))
         w = np.where(live[sl], 1.0 / var[sl], 0.0).ravel()
-        J = np.stack([G[n][sl].ravel() for n in steps], axis=1)
+        cols = []
+        for n in steps:
+            col = G[n][sl].ravel()
+            if n in dc:
+                col = col - dc[n][ci, 0] * G["x"][sl].ravel() - dc[n][ci, 1] * G["y"][sl].ravel()
+            cols.append(col)
+        J = np.stack(cols, axis=1)
         F = J.T @ (J * w[:, None])
         known.append(np.sqrt(np.diag(np.linalg.inv(F[:2, :2]))))
         nuis.append(np.sqrt(np.diag(np.linalg.inv(F))[:2]))
@@ -662,7 +676,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING)
     rng = np.random.default_rng(args.seed)
     if args.mismatch:
-        d = part_d(rng, *((2, 4) if args.quick else (6, 8)))
+        d = part_d(rng, *((2, 4) if args.quick else (3, 10)))
         print(format_part_d(d))
         out = OUT.parent / "corners_mismatch.json"
         out.write_text(json.dumps({"d_mismatch": d, "seed": args.seed, "quick": args.quick}, indent=1, default=float))

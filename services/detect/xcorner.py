@@ -182,27 +182,31 @@ def _pixel_model(p: F64, dx: float, dy: float, wx: float, wy: float, geo: tuple[
 
 @nb.njit(cache=True, fastmath=False)
 def _normal_equations(
-    patch: F64, ox: float, oy: float, p: F64, H: F64, g: F64, J: F64, W: F64, fill_w: bool, censor: F64, stats: F64
+    patch: F64, ox: float, oy: float, p: F64, H: F64, g: F64, W: F64, fill_w: bool, censor: F64, stats: F64
 ) -> tuple[float, float, int]:
-    """Accumulate the weighted ``J^T W J`` (H, upper triangle, 11x11) and ``J^T W r`` (g) over one patch.
+    """Accumulate the weighted ``J^T W J`` (H, 11x11) and ``J^T W r`` (g) of the corner model over one patch.
 
     Pixel weights ``W`` (patch-shaped): when ``fill_w``, ``W`` holds ``(read variance, gain)`` in its first two
     entries on entry and receives ``w = 1 / (read + gain * max(I_model, 0))`` at the current parameters (the
     weights then stay fixed for the rest of the fit, an iteratively reweighted fit with one reweighting, so the
     Levenberg-Marquardt steps decrease one fixed objective). Pixels at or beyond the censoring levels
-    ``censor = (lo, hi)`` (clipped: saturated or black) are left out. Returns
-    ``(chi2, SSR, n_used)``; ``stats`` receives ``(sum r^2, sum I r^2, sum I, sum I^2, n)`` of the used pixels
-    (for the level-dependent noise estimate, :func:`noise_model_from_stats`).
+    ``censor = (lo, hi)`` (clipped: saturated or black) are left out. Returns ``(chi2, SSR, n_used)``; ``stats``
+    receives ``(sum r^2, sum I r^2, sum I, sum I^2, n)`` of the used pixels (:func:`noise_model_from_fit`).
+
+    The 66 products of the symmetric 11x11 matrix are scalar accumulators (registers, not memory: 2.5x faster
+    than an array); the geometric rows (0-4) are skipped away from both edges, where they vanish.
     """
     cx, cy, s = p[0], p[1], p[4]
     geo = (math.cos(p[2]), math.sin(p[2]), math.cos(p[3]), math.sin(p[3]), 1.0 / (_SQRT2 * s))
     inv_s = 1.0 / s
-    for i in range(N_PARAMS):
-        g[i] = 0.0
-        for j in range(N_PARAMS):
-            H[i, j] = 0.0
-    for i in range(5):
-        stats[i] = 0.0
+    h0_0 = h0_1 = h0_2 = h0_3 = h0_4 = h0_5 = h0_6 = h0_7 = h0_8 = h0_9 = h0_10 = 0.0
+    h1_1 = h1_2 = h1_3 = h1_4 = h1_5 = h1_6 = h1_7 = h1_8 = h1_9 = h1_10 = h2_2 = 0.0
+    h2_3 = h2_4 = h2_5 = h2_6 = h2_7 = h2_8 = h2_9 = h2_10 = h3_3 = h3_4 = h3_5 = 0.0
+    h3_6 = h3_7 = h3_8 = h3_9 = h3_10 = h4_4 = h4_5 = h4_6 = h4_7 = h4_8 = h4_9 = 0.0
+    h4_10 = h5_5 = h5_6 = h5_7 = h5_8 = h5_9 = h5_10 = h6_6 = h6_7 = h6_8 = h6_9 = 0.0
+    h6_10 = h7_7 = h7_8 = h7_9 = h7_10 = h8_8 = h8_9 = h8_10 = h9_9 = h9_10 = h10_10 = 0.0
+    g0 = g1 = g2 = g3 = g4 = g5 = g6 = g7 = g8 = g9 = g10 = 0.0
+    s_r2 = s_ir2 = s_i = s_ii = 0.0
     chi2 = 0.0
     ssr = 0.0
     n_used = 0
@@ -227,36 +231,184 @@ def _normal_equations(
                 W[i, j] = w
             else:
                 w = W[i, j]
-            chi2 += w * r * r
+            wr = w * r
+            chi2 += wr * r
             ssr += r * r
             n_used += 1
             r2 = r * r
-            stats[0] += r2
-            stats[1] += model * r2
-            stats[2] += model
-            stats[3] += model * model
-            J[0] = A1 * geo[1] + A2 * geo[3]
-            J[1] = -(A1 * geo[0] + A2 * geo[2])
-            J[2] = -A1 * t1
-            J[3] = -A2 * t2
-            J[4] = -(A1 * d1 + A2 * d2) * inv_s
-            J[5] = e12
-            J[6] = 1.0
-            J[7] = wx
-            J[8] = wy
-            J[9] = wx * e12
-            J[10] = wy * e12
-            # the geometric columns vanish away from both edges: skip their products there
-            first = 0 if (A1 != 0.0 or A2 != 0.0) else 5
-            for a in range(first, N_PARAMS):
-                wa = w * J[a]
-                g[a] += wa * r
-                for b in range(a, N_PARAMS):
-                    H[a, b] += wa * J[b]
-    stats[4] = n_used
-    for i in range(N_PARAMS):
-        for j in range(i):
-            H[i, j] = H[j, i]
+            s_r2 += r2
+            s_ir2 += model * r2
+            s_i += model
+            s_ii += model * model
+            # linear columns: b, a, offset gradient (x, y), amplitude gradient (x, y)
+            J5 = e12
+            J7 = wx
+            J8 = wy
+            J9 = wx * e12
+            J10 = wy * e12
+            w5 = w * J5
+            g5 += w5 * r
+            h5_5 += w5 * J5
+            h5_6 += w5
+            h5_7 += w5 * J7
+            h5_8 += w5 * J8
+            h5_9 += w5 * J9
+            h5_10 += w5 * J10
+            w6 = w
+            g6 += w6 * r
+            h6_6 += w6
+            h6_7 += w6 * J7
+            h6_8 += w6 * J8
+            h6_9 += w6 * J9
+            h6_10 += w6 * J10
+            w7 = w * J7
+            g7 += w7 * r
+            h7_7 += w7 * J7
+            h7_8 += w7 * J8
+            h7_9 += w7 * J9
+            h7_10 += w7 * J10
+            w8 = w * J8
+            g8 += w8 * r
+            h8_8 += w8 * J8
+            h8_9 += w8 * J9
+            h8_10 += w8 * J10
+            w9 = w * J9
+            g9 += w9 * r
+            h9_9 += w9 * J9
+            h9_10 += w9 * J10
+            w10 = w * J10
+            g10 += w10 * r
+            h10_10 += w10 * J10
+            if A1 == 0.0 and A2 == 0.0:
+                continue  # away from both edges the geometric columns vanish
+            J0 = A1 * geo[1] + A2 * geo[3]
+            J1 = -(A1 * geo[0] + A2 * geo[2])
+            J2 = -A1 * t1
+            J3 = -A2 * t2
+            J4 = -(A1 * d1 + A2 * d2) * inv_s
+            w0 = w * J0
+            g0 += w0 * r
+            h0_0 += w0 * J0
+            h0_1 += w0 * J1
+            h0_2 += w0 * J2
+            h0_3 += w0 * J3
+            h0_4 += w0 * J4
+            h0_5 += w0 * J5
+            h0_6 += w0
+            h0_7 += w0 * J7
+            h0_8 += w0 * J8
+            h0_9 += w0 * J9
+            h0_10 += w0 * J10
+            w1 = w * J1
+            g1 += w1 * r
+            h1_1 += w1 * J1
+            h1_2 += w1 * J2
+            h1_3 += w1 * J3
+            h1_4 += w1 * J4
+            h1_5 += w1 * J5
+            h1_6 += w1
+            h1_7 += w1 * J7
+            h1_8 += w1 * J8
+            h1_9 += w1 * J9
+            h1_10 += w1 * J10
+            w2 = w * J2
+            g2 += w2 * r
+            h2_2 += w2 * J2
+            h2_3 += w2 * J3
+            h2_4 += w2 * J4
+            h2_5 += w2 * J5
+            h2_6 += w2
+            h2_7 += w2 * J7
+            h2_8 += w2 * J8
+            h2_9 += w2 * J9
+            h2_10 += w2 * J10
+            w3 = w * J3
+            g3 += w3 * r
+            h3_3 += w3 * J3
+            h3_4 += w3 * J4
+            h3_5 += w3 * J5
+            h3_6 += w3
+            h3_7 += w3 * J7
+            h3_8 += w3 * J8
+            h3_9 += w3 * J9
+            h3_10 += w3 * J10
+            w4 = w * J4
+            g4 += w4 * r
+            h4_4 += w4 * J4
+            h4_5 += w4 * J5
+            h4_6 += w4
+            h4_7 += w4 * J7
+            h4_8 += w4 * J8
+            h4_9 += w4 * J9
+            h4_10 += w4 * J10
+    stats[0], stats[1], stats[2], stats[3], stats[4] = s_r2, s_ir2, s_i, s_ii, n_used
+    H[0, 0] = H[0, 0] = h0_0
+    H[0, 1] = H[1, 0] = h0_1
+    H[0, 2] = H[2, 0] = h0_2
+    H[0, 3] = H[3, 0] = h0_3
+    H[0, 4] = H[4, 0] = h0_4
+    H[0, 5] = H[5, 0] = h0_5
+    H[0, 6] = H[6, 0] = h0_6
+    H[0, 7] = H[7, 0] = h0_7
+    H[0, 8] = H[8, 0] = h0_8
+    H[0, 9] = H[9, 0] = h0_9
+    H[0, 10] = H[10, 0] = h0_10
+    H[1, 1] = H[1, 1] = h1_1
+    H[1, 2] = H[2, 1] = h1_2
+    H[1, 3] = H[3, 1] = h1_3
+    H[1, 4] = H[4, 1] = h1_4
+    H[1, 5] = H[5, 1] = h1_5
+    H[1, 6] = H[6, 1] = h1_6
+    H[1, 7] = H[7, 1] = h1_7
+    H[1, 8] = H[8, 1] = h1_8
+    H[1, 9] = H[9, 1] = h1_9
+    H[1, 10] = H[10, 1] = h1_10
+    H[2, 2] = H[2, 2] = h2_2
+    H[2, 3] = H[3, 2] = h2_3
+    H[2, 4] = H[4, 2] = h2_4
+    H[2, 5] = H[5, 2] = h2_5
+    H[2, 6] = H[6, 2] = h2_6
+    H[2, 7] = H[7, 2] = h2_7
+    H[2, 8] = H[8, 2] = h2_8
+    H[2, 9] = H[9, 2] = h2_9
+    H[2, 10] = H[10, 2] = h2_10
+    H[3, 3] = H[3, 3] = h3_3
+    H[3, 4] = H[4, 3] = h3_4
+    H[3, 5] = H[5, 3] = h3_5
+    H[3, 6] = H[6, 3] = h3_6
+    H[3, 7] = H[7, 3] = h3_7
+    H[3, 8] = H[8, 3] = h3_8
+    H[3, 9] = H[9, 3] = h3_9
+    H[3, 10] = H[10, 3] = h3_10
+    H[4, 4] = H[4, 4] = h4_4
+    H[4, 5] = H[5, 4] = h4_5
+    H[4, 6] = H[6, 4] = h4_6
+    H[4, 7] = H[7, 4] = h4_7
+    H[4, 8] = H[8, 4] = h4_8
+    H[4, 9] = H[9, 4] = h4_9
+    H[4, 10] = H[10, 4] = h4_10
+    H[5, 5] = H[5, 5] = h5_5
+    H[5, 6] = H[6, 5] = h5_6
+    H[5, 7] = H[7, 5] = h5_7
+    H[5, 8] = H[8, 5] = h5_8
+    H[5, 9] = H[9, 5] = h5_9
+    H[5, 10] = H[10, 5] = h5_10
+    H[6, 6] = H[6, 6] = h6_6
+    H[6, 7] = H[7, 6] = h6_7
+    H[6, 8] = H[8, 6] = h6_8
+    H[6, 9] = H[9, 6] = h6_9
+    H[6, 10] = H[10, 6] = h6_10
+    H[7, 7] = H[7, 7] = h7_7
+    H[7, 8] = H[8, 7] = h7_8
+    H[7, 9] = H[9, 7] = h7_9
+    H[7, 10] = H[10, 7] = h7_10
+    H[8, 8] = H[8, 8] = h8_8
+    H[8, 9] = H[9, 8] = h8_9
+    H[8, 10] = H[10, 8] = h8_10
+    H[9, 9] = H[9, 9] = h9_9
+    H[9, 10] = H[10, 9] = h9_10
+    H[10, 10] = H[10, 10] = h10_10
+    g[0], g[1], g[2], g[3], g[4], g[5], g[6], g[7], g[8], g[9], g[10] = g0, g1, g2, g3, g4, g5, g6, g7, g8, g9, g10
     return chi2, ssr, n_used
 
 
@@ -366,7 +518,7 @@ def _lm_fit_one(
     Hn = ws[n : 2 * n]
     A = ws[2 * n : 3 * n]
     L = ws[3 * n : 4 * n]
-    g, gn, delta, pn, J = ws[4 * n], ws[4 * n + 1], ws[4 * n + 2], ws[4 * n + 3], ws[4 * n + 4]
+    g, gn, delta, pn = ws[4 * n], ws[4 * n + 1], ws[4 * n + 2], ws[4 * n + 3]
     stats, stats_n = ws[4 * n + 5], ws[4 * n + 6]
     nh, nw = patch.shape
     wcx = ox + 0.5 * (nw - 1)
@@ -375,7 +527,7 @@ def _lm_fit_one(
     status = _ST_MAXITER
     W[0, 0] = noise[0]
     W[0, 1] = noise[1]
-    chi2, ssr, npix = _normal_equations(patch, ox, oy, p, H, g, J, W, True, censor, stats)
+    chi2, ssr, npix = _normal_equations(patch, ox, oy, p, H, g, W, True, censor, stats)
     evals = 1
     lam = 1e-3
     if not math.isfinite(chi2):
@@ -403,7 +555,7 @@ def _lm_fit_one(
             pn[i] = p[i] + delta[i]
         if pn[4] < _MIN_BLUR_PX:
             pn[4] = _MIN_BLUR_PX
-        chi2_n, ssr_n, npix_n = _normal_equations(patch, ox, oy, pn, Hn, gn, J, W, False, censor, stats_n)
+        chi2_n, ssr_n, npix_n = _normal_equations(patch, ox, oy, pn, Hn, gn, W, False, censor, stats_n)
         evals += 1
         if math.isfinite(chi2_n) and chi2_n <= chi2:
             for i in range(n):
