@@ -12,7 +12,7 @@ import logging
 from bridgecam.common.runtime import Message
 from bridgecam.common.svcargs import EXIT_CONFIG, add_service_arguments, load_site_or_exit, make_service
 from bridgecam.detect.frameview import FrameError, FullFrame, RoiFrame
-from bridgecam.detect.tracker import Tracker
+from bridgecam.detect.tracker import Tracker, TrackerSettings
 from bridgecam.schemas import messages
 from bridgecam.schemas.codec import MessageError
 
@@ -27,7 +27,7 @@ def run(args: argparse.Namespace) -> int:
     site = load_site_or_exit(args.site)
     if site is None:
         return EXIT_CONFIG
-    tracker = Tracker(site)
+    tracker = Tracker(TrackerSettings.from_site(site))
     bridge, camera = site.bridge, site.camera.id
     shape_hw = (site.camera.height_px, site.camera.width_px)
     with make_service("detect", site, args) as svc:

@@ -28,7 +28,7 @@ from bridgecam.detect.xcorner import (
     image_full_scale_dn,
     noise_model_from_fit,
 )
-from bridgecam.schemas.site import SiteConfig, TargetConfig
+from bridgecam.schemas.site import DetectConfig, SiteConfig, TargetConfig
 from bridgecam.schemas.types import FrameObservations, TargetObservation, TargetStatus
 
 F64 = NDArray[np.float64]
@@ -75,25 +75,53 @@ def _bbox_region(
     return x0, y0, max(0, x1 - x0), max(0, y1 - y0)
 
 
+@dataclass(frozen=True)
+class TrackerSettings:
+    """What the tracker needs to know about a site: its targets, the detection settings and the camera geometry.
+
+    ``targets`` uses ``id``, ``approx_xy_px``, ``search_region_px``, ``distance_m`` and ``pattern``; ``detect`` the
+    ``[detect]`` table; ``focal_length_px`` turns a target's ``distance_m`` into its expected size in the image.
+    """
+
+    targets: tuple[TargetConfig, ...]
+    detect: DetectConfig
+    width_px: int
+    height_px: int
+    focal_length_px: float
+    camera_id: str = "cam0"
+
+    @staticmethod
+    def from_site(site: SiteConfig) -> TrackerSettings:
+        cam = site.camera
+        return TrackerSettings(
+            targets=tuple(site.targets),
+            detect=site.detect,
+            width_px=int(cam.width_px),
+            height_px=int(cam.height_px),
+            focal_length_px=float(cam.focal_length_px),
+            camera_id=cam.id,
+        )
+
+
 class Tracker:
     """Acquire and follow the targets of one camera (METHOD.md §1, §6).
 
     Parameters
     ----------
-    site : SiteConfig
-        Uses ``site.targets`` (``approx_xy_px``, ``search_region_px``), ``site.detect`` (``half_window_px``,
-        ``search_margin_px``, ``min_contrast_dn``, ``max_sigma_px``) and the camera's image size.
+    settings : TrackerSettings (or a SiteConfig, reduced to one with :meth:`TrackerSettings.from_site`)
     """
 
-    def __init__(self, site: SiteConfig) -> None:
-        self.site = site
-        self.shape_hw = (int(site.camera.height_px), int(site.camera.width_px))
-        self.detect = site.detect
-        self._tracks: dict[str, _Track] = {t.id: _Track(cfg=t) for t in site.targets}
+    def __init__(self, settings: TrackerSettings | SiteConfig) -> None:
+        if isinstance(settings, SiteConfig):
+            settings = TrackerSettings.from_site(settings)
+        self.settings = settings
+        self.shape_hw = (settings.height_px, settings.width_px)
+        self.detect = settings.detect
+        self._tracks: dict[str, _Track] = {t.id: _Track(cfg=t) for t in settings.targets}
         self._full_scale: float | None = None  # full scale of the current frames (bit depth), DN
         self._full_scale_by_dtype: dict[str, float] = {}  # latched per pixel type
         self._dtype: str | None = None
-        self._focal_px = float(site.camera.focal_length_px)
+        self._focal_px = settings.focal_length_px
         self._reasons: dict[str, str] = {}  # why a target is not acquired
         self._noise: tuple[float, float] | None = None  # running (read variance, shot gain) for the weighted fit
 
@@ -119,7 +147,7 @@ class Tracker:
         if tuple(frame.shape_hw) != self.shape_hw:
             raise FrameShapeError(
                 f"frame is {frame.shape_hw[1]}x{frame.shape_hw[0]} px but camera "
-                f"'{self.site.camera.id}' is {self.shape_hw[1]}x{self.shape_hw[0]} px"
+                f"'{self.settings.camera_id}' is {self.shape_hw[1]}x{self.shape_hw[0]} px"
             )
         self._update_full_scale(frame)
         obs: dict[str, TargetObservation] = {}
@@ -138,7 +166,7 @@ class Tracker:
         for tr in self._tracks.values():
             if tr.cfg.id not in obs:  # not found anywhere
                 obs[tr.cfg.id] = TargetObservation(tr.cfg.id, tr.status)
-        ordered = {t.id: obs[t.id] for t in self.site.targets}
+        ordered = {t.id: obs[t.id] for t in self.settings.targets}
         return FrameObservations(seq=seq, t_capture_ns=t_capture_ns, targets=ordered)
 
     def rois(self) -> list[tuple[str, int, int, int, int]]:

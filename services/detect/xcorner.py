@@ -2,19 +2,27 @@
 
 Model of one corner, over a square window of half-size ``R`` around a guess::
 
-    I(p) = b + a * E1(p) * E2(p),    E_k = erf(d_k(p) / (sqrt(2) * s))
+    I(p) = b + g_b . w(p) + (a + g_a . w(p)) * E1(p) * E2(p),    E_k = erf(d_k(p) / (sqrt(2) * s))
     d_k(p) = -(x - cx) * sin(theta_k) + (y - cy) * cos(theta_k)
 
 ``d_k`` is the signed distance from pixel centre ``p = (x, y)`` to edge line ``k`` through the corner
 ``(cx, cy)`` at angle ``theta_k``; ``s`` is the edge blur, which absorbs the pixel-area integration
-(``s**2 ~ sigma_blur**2 + 1/12``). The seven parameters ``(cx, cy, theta1, theta2, s, a, b)`` are fitted by
-Levenberg-Marquardt, one numba kernel accumulating ``J^T J`` and ``J^T r`` per corner without storing the
-Jacobian (the "parametric blurred X-corner model" of the research note, after Yang et al. 2018). The model is
-point-symmetric about the corner, so the position is unbiased even when the two edges are not orthogonal.
+(``s**2 ~ sigma_blur**2 + 1/12``); ``w(p)`` is the pixel's offset from the window centre, ``g_b`` and ``g_a``
+the gradients of the offset and of the contrast over the window (illumination, vignetting, flare: real light is
+never uniform, and a 0.1 DN/px gradient the model did not have biased the corners by 0.025 px). The eleven
+parameters ``(cx, cy, theta1, theta2, s, a, b, g_b, g_a)`` are fitted by Levenberg-Marquardt, one numba kernel
+accumulating ``J^T W J`` and ``J^T W r`` per corner without storing the Jacobian (the "parametric blurred
+X-corner model" of the research note, after Yang et al. 2018). The model is point-symmetric about the corner, so
+the position is unbiased even when the two edges are not orthogonal. An illumination gradient on the object
+(before the blur) moves the blurred corner by ``-s**2 g_a / a``; the reported position is corrected for it.
 
-Under white Gaussian noise this least-squares fit is the maximum-likelihood estimator; its covariance is
-``(J^T J)^-1 * sigma_r**2`` with ``sigma_r**2`` the residual variance, which is what :class:`CornerFit`
-reports. :func:`crb_xcorner_px` gives the Cramér-Rao bound for the same window (METHOD.md §6).
+Real sensors: the fit is weighted by ``1 / var(I)`` with ``var = read + gain * I`` when a noise model is given or
+estimated (shot-noise-dominated images, :func:`noise_model_from_fit`); clipped pixels (0 and full scale,
+saturation) are left out; thresholds in DN scale with the image's full scale (:func:`full_scale_dn`: 8-, 10-,
+12-, 16-bit and float images in [0, 1]).
+
+Under Gaussian noise this (weighted) least-squares fit is the maximum-likelihood estimator; its covariance is
+``(J^T W J)^-1 * chi2 / dof``, which is what :class:`CornerFit` reports. :func:`crb_xcorner_px` gives the Cramér-Rao bound for the same window (METHOD.md §6).
 
 Conventions: pixel centres at integer coordinates (OpenCV); angles normalised so that ``theta1`` is the
 more horizontal edge in ``(-pi/2, pi/2]`` and ``theta2`` the more vertical one in ``(-pi, 0]`` (so that
@@ -714,6 +722,48 @@ def _illumination_shift(pn: F64, origins: F64, size: F64) -> F64:
     return (pn[:, 4] ** 2)[:, None] * rel
 
 
+def _store_results(
+    out: CornerFit,
+    idx: NDArray[np.int64],
+    pp: F64,
+    origins: F64,
+    window_px: float,
+    cov: F64,
+    stats: F64,
+    iters: NDArray[np.int64],
+    status: NDArray[np.int64],
+    min_contrast_dn: float,
+) -> None:
+    """Write the kernel's results for corners ``idx`` into ``out``: canonical angles, the illumination
+    correction, uncertainty scaled by the reduced chi^2, and the acceptance tests (converged, significant)."""
+    m = idx.size
+    size = np.full(m, window_px)
+    shift = _illumination_shift(pp, origins, size)
+    pn, pol = _normalise(pp)
+    npix = stats[:, 2]
+    dof = np.maximum(npix - N_PARAMS, 1)
+    var_r = stats[:, 1] / dof  # RMS residual (DN)
+    scale = stats[:, 0] / dof  # reduced chi^2 (1 when the noise model is right)
+    # a flat or noise-only window "fits" a vanishing corner: demand a contrast above the residual level
+    significant = 2.0 * np.abs(pn[:, 5]) >= np.maximum(min_contrast_dn, MIN_CONTRAST_TO_RESIDUAL * np.sqrt(var_r))
+    ok = (status == _ST_OK) & significant & np.all(np.isfinite(shift), axis=1)
+    sig = np.sqrt(np.stack([cov[:, 0, 0], cov[:, 1, 1]], axis=1) * scale[:, None])
+    okf = ok[:, None]
+    out.xy_px[idx] = np.where(okf, pn[:, 0:2] + shift, np.nan)
+    out.sigma_xy_px[idx] = np.where(okf, sig, np.nan)
+    out.angles_rad[idx] = np.where(okf, pn[:, 2:4], np.nan)
+    out.blur_px[idx] = np.where(ok, pn[:, 4], np.nan)
+    out.contrast_dn[idx] = np.where(ok, 2.0 * np.abs(pn[:, 5]), np.nan)
+    out.offset_dn[idx] = np.where(ok, pn[:, 6], np.nan)
+    grad = np.column_stack([pn[:, 7:9], pn[:, 9:11] * pol[:, None]])
+    out.gradient_dn_per_px[idx] = np.where(okf, grad, np.nan)
+    out.residual_dn[idx] = np.where(ok, np.sqrt(var_r), np.nan)
+    out.level_stats[idx] = np.where(okf, stats[:, 3:8], np.nan)
+    out.converged[idx] = ok
+    out.iterations[idx] = iters
+    out.polarity[idx] = np.where(ok, pol, 0)
+
+
 def fit_xcorner_patches(
     patches: F64,
     patch_origins_xy_px: NDArray[np.int64] | F64,
@@ -781,31 +831,7 @@ def fit_xcorner_patches(
         iters,
         status,
     )
-    size = np.full(m, float(patches.shape[1]))
-    shift = _illumination_shift(pp, origins, size)
-    pn, pol = _normalise(pp)
-    npix = stats[:, 2]
-    dof = np.maximum(npix - N_PARAMS, 1)
-    var_r = stats[:, 1] / dof  # RMS residual (DN)
-    scale = stats[:, 0] / dof  # reduced chi^2 (1 when the noise model is right)
-    # a flat or noise-only window "fits" a vanishing corner: demand a contrast above the residual level
-    significant = 2.0 * np.abs(pn[:, 5]) >= np.maximum(min_contrast_dn, MIN_CONTRAST_TO_RESIDUAL * np.sqrt(var_r))
-    ok = (status == _ST_OK) & significant & np.all(np.isfinite(shift), axis=1)
-    sig = np.sqrt(np.stack([cov[:, 0, 0], cov[:, 1, 1]], axis=1) * scale[:, None])
-    okf = ok[:, None]
-    out.xy_px[idx] = np.where(okf, pn[:, 0:2] + shift, np.nan)
-    out.sigma_xy_px[idx] = np.where(okf, sig, np.nan)
-    out.angles_rad[idx] = np.where(okf, pn[:, 2:4], np.nan)
-    out.blur_px[idx] = np.where(ok, pn[:, 4], np.nan)
-    out.contrast_dn[idx] = np.where(ok, 2.0 * np.abs(pn[:, 5]), np.nan)
-    out.offset_dn[idx] = np.where(ok, pn[:, 6], np.nan)
-    grad = np.column_stack([pn[:, 7:9], pn[:, 9:11] * pol[:, None]])
-    out.gradient_dn_per_px[idx] = np.where(okf, grad, np.nan)
-    out.residual_dn[idx] = np.where(ok, np.sqrt(var_r), np.nan)
-    out.level_stats[idx] = np.where(okf, stats[:, 3:8], np.nan)
-    out.converged[idx] = ok
-    out.iterations[idx] = iters
-    out.polarity[idx] = np.where(ok, pol, 0)
+    _store_results(out, idx, pp, origins, float(patches.shape[1]), cov, stats, iters, status, min_contrast_dn)
     return out
 
 
