@@ -9,7 +9,11 @@ Prints tables and writes bench/results/corners.json:
       bridgecam, cv2.cornerSubPix (window sweep), chess-corners 1.6 (ChESS + saddle-point refiner, radius sweep)
       and pyidi 1.4's compiled Lucas-Kanade (21x21 ROI, displacement only);
   (b) a one-at-a-time sweep of noise (1-8 DN), blur (0.5-2.5 px) and contrast (40-200 DN) with the bound;
-  (c) speed, single thread: us per corner (20 corners batched), and frames/s of Tracker.process for 10 targets.
+  (c) speed, single thread: us per corner (20 corners batched), and frames/s of Tracker.process for 10 targets;
+  (d) model mismatch (sim/optics.py): illumination gradients, vignetting, defocus / astigmatic / motion PSFs,
+      saturation, 10/12/16-bit and float images, shot noise (weighted fit), JPEG 90 and H.264 (no limit): RMS over
+      the CRB (with nuisance parameters), the noise-free systematic error, mean error and coverage per condition
+      (also alone: --mismatch, writes bench/results/corners_mismatch.json). --speed: only Tracker.process frames/s.
 
 Frames come from bridgecam.sim.render (exact: Gaussian PSF before pixel-area integration), quantised to uint8.
 All methods see the same frames. Error convention: pixel centres at integer coordinates.
@@ -719,10 +723,13 @@ def main(argv: list[str] | None = None) -> int:
         "    chess-corners: detector + refiner on a 41x41 crop per corner; "
         "pyidi: per point per frame incl. its frame loop"
     )
+    d = part_d(rng, *((2, 4) if args.quick else (3, 10)))
+    print(format_part_d(d))
     res = {
         "a_accuracy": a,
         "b_sweep": b,
         "c_speed": c,
+        "d_mismatch": d,
         "seed": args.seed,
         "quick": args.quick,
         "runtime_s": time.perf_counter() - t0,

@@ -54,20 +54,16 @@ def test_illumination_gradient_on_the_object_gives_no_bias(gradient_dn_per_px):
         assert worst < BIAS_LIMIT_PX
 
 
-def test_without_the_gradient_terms_a_gradient_would_bias_the_corners():
-    """Guards the test above: the same scene's gradient is large enough to matter for a model without it."""
+def test_the_rendered_illumination_gradient_is_as_large_as_specified():
+    """Guards the tests above: the rendered gradient is the 0.2 DN/px the limit is stated for."""
     rng = np.random.default_rng(2)
     b = _board(rng)
     flat = render_optics(SHAPE, [b], Optics())
     lit = render_optics(
         SHAPE, [b], Optics(illumination_gradient_per_px=(0.2 / 125, 0.0), illumination_origin_xy_px=CENTRE)
     )
-    diff = lit - flat
-    assert np.ptp(diff[CENTRE_ROWS(), :]) > 2 * R * 0.15  # > 0.15 DN/px across the window
-
-
-def CENTRE_ROWS():
-    return slice(int(CENTRE[1]) - 2, int(CENTRE[1]) + 3)
+    rows = slice(int(CENTRE[1]) - 2, int(CENTRE[1]) + 3)
+    assert np.ptp((lit - flat)[rows, :]) > 2 * R * 0.15  # > 0.15 DN/px across the window
 
 
 def test_vignetting_gives_no_bias():
