@@ -9,7 +9,11 @@ Prints tables and writes bench/results/corners.json:
       bridgecam, cv2.cornerSubPix (window sweep), chess-corners 1.6 (ChESS + saddle-point refiner, radius sweep)
       and pyidi 1.4's compiled Lucas-Kanade (21x21 ROI, displacement only);
   (b) a one-at-a-time sweep of noise (1-8 DN), blur (0.5-2.5 px) and contrast (40-200 DN) with the bound;
-  (c) speed, single thread: us per corner (20 corners batched), and frames/s of Tracker.process for 10 targets.
+  (c) speed, single thread: us per corner (20 corners batched), and frames/s of Tracker.process for 10 targets;
+  (d) model mismatch (sim/optics.py): illumination gradients, vignetting, defocus / astigmatic / motion PSFs,
+      saturation, 10/12/16-bit and float images, shot noise (weighted fit), JPEG 90 and H.264 (no limit): RMS over
+      the CRB (with nuisance parameters), the noise-free systematic error, mean error and coverage per condition
+      (also alone: --mismatch, writes bench/results/corners_mismatch.json). --speed: only Tracker.process frames/s.
 
 Frames come from bridgecam.sim.render (exact: Gaussian PSF before pixel-area integration), quantised to uint8.
 All methods see the same frames. Error convention: pixel centres at integer coordinates.
@@ -353,8 +357,22 @@ def part_c(rng):
         t = time.perf_counter()
         lk.get_displacements(autosave=False)
         res["pyidi_lk_us_per_corner"] = (time.perf_counter() - t) / (nf - 1) / n * 1e6
-    # Tracker.process for 10 targets
+    res.update(tracker_speed(rng))
+    return res
+
+
+def tracker_speed(rng, n_frames: int = 150) -> dict:
+    """Frames/s of Tracker.process for 10 targets (20 corners) on 1800x540 frames, one thread."""
     from bridgecam.schemas.site import parse_site
+
+    R = auto_half_window_px(80.0)
+    W, H = 1800, 540
+    grid = [(i, j) for i in range(5) for j in range(2)]
+    centres = [np.array([200.0 + 330 * i, 140.0 + 260 * j]) + rng.uniform(-0.5, 0.5, 2) for i, j in grid]
+    boards = [board_facing(c, 80.0, black_dn=30, white_dn=220, blur_sigma_px=1.0) for c in centres]
+    frames = [render((H, W), boards, read_noise_dn=2.0, rng=rng) for _ in range(4)]
+    n = 2 * len(boards)
+    res: dict = {"R": R}
 
     site = parse_site(
         {
@@ -373,7 +391,7 @@ def part_c(rng):
     )
     tr = Tracker(site)
     tr.process(FullFrame(frames[0]), 0, 0)
-    nfr = 150
+    nfr = n_frames
     views = [FullFrame(f) for f in frames]
     t = time.perf_counter()
     for k in range(1, nfr + 1):
@@ -383,6 +401,225 @@ def part_c(rng):
     res["tracker_us_per_corner_all_in"] = dt / nfr / n * 1e6
     res["tracker_all_ok"] = all(o.status.name == "OK" for o in fo.targets.values())
     return res
+
+
+# ------------------------------------------------------------------------------------------------- part d
+D_SHAPE = (130, 200)  # one board of 60 px squares per rendered crop
+D_SQUARE_PX = 60.0
+D_ORIGIN = (1800.0, 900.0)  # the crop's place in a 4096 x 2160 frame (vignetting is about the frame centre)
+D_CORNER_ORIGIN = (3600.0, 1800.0)  # a crop near the frame's corner (strongest vignetting gradient)
+RMS_OVER_CRB_LIMIT = 1.5
+BIAS_LIMIT_PX = 0.002
+
+
+def _d_conditions():
+    """(name, optics, sensor, board kwargs, origin, post) per model-mismatch condition; post: "jpeg90" / "h264"."""
+    from bridgecam.sim.optics import PSF, Optics, Sensor
+
+    s8 = Sensor(bits=8, read_noise_dn=2.0)
+    ang = math.radians(35.0)
+
+    def grad(dn_per_px):  # DN/px across the window at its mean level (125 DN)
+        return (dn_per_px / 125.0 * math.cos(ang), dn_per_px / 125.0 * math.sin(ang))
+
+    c = []
+    c.append(("reference (Gaussian PSF, 8 bit)", Optics(), s8, {}, D_ORIGIN, None))
+    for g in (0.1, 0.2):
+        o = Optics(
+            illumination_gradient_per_px=grad(g), illumination_origin_xy_px=(D_ORIGIN[0] + 100, D_ORIGIN[1] + 65)
+        )
+        c.append((f"illumination gradient {g} DN/px", o, s8, {}, D_ORIGIN, None))
+    c.append(("vignetting 50 % at the frame corner", Optics(vignetting=0.5), s8, {}, D_CORNER_ORIGIN, None))
+    c.append(("defocus disk r = 2 px", Optics(psf=PSF.defocus_disk(2.0, n_rings=3)), s8, {}, D_ORIGIN, None))
+    c.append(("astigmatism +1 px along x", Optics(psf=PSF.astigmatic(1.0, 0.0)), s8, {}, D_ORIGIN, None))
+    c.append(("astigmatism +1 px at 45 deg", Optics(psf=PSF.astigmatic(1.0, 45.0)), s8, {}, D_ORIGIN, None))
+    c.append(("motion blur 3 px along x", Optics(psf=PSF.motion(3.0, 0.0)), s8, {}, D_ORIGIN, None))
+    c.append(("saturation (white 320 DN -> 255)", Optics(), s8, {"white": 320.0}, D_ORIGIN, None))
+    for bits in (10, 12, 16):
+        c.append((f"{bits}-bit data", Optics(), Sensor(bits=bits, read_noise_dn=2.0), {}, D_ORIGIN, None))
+    c.append(("float image in [0, 1]", Optics(), Sensor(bits=0, read_noise_dn=2.0), {}, D_ORIGIN, None))
+    shot = Sensor(bits=8, read_noise_dn=0.5, shot_noise_gain=0.5)
+    c.append(("shot noise (gain 0.5 DN, read 0.5 DN)", Optics(), shot, {}, D_ORIGIN, None))
+    c.append(("JPEG quality 90 (no limit)", Optics(), s8, {}, D_ORIGIN, "jpeg90"))
+    c.append(("H.264 video (no limit)", Optics(), s8, {}, D_ORIGIN, "h264"))
+    return c
+
+
+def _h264_writer(path: str, size_wh: tuple[int, int]):
+    """An OpenCV H.264 VideoWriter, or None when this OpenCV build has no H.264 encoder."""
+    for fourcc in ("avc1", "H264", "X264"):
+        w = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*fourcc), 30.0, size_wh, False)
+        if w.isOpened():
+            return w
+        w.release()
+    return None
+
+
+def _d_board(centre, angle_deg, skew_deg=0.0, white=220.0, black=30.0, blur=1.0):
+    return board_facing(
+        centre, D_SQUARE_PX, angle_deg=angle_deg, skew_deg=skew_deg, black_dn=black, white_dn=white, blur_sigma_px=blur
+    )
+
+
+def _d_crb(centre, angle_deg, white, optics, sensor, origin, R):
+    """Per-axis CRB (2 corners, 2 axes) px, with the nuisance parameters known and unknown.
+
+    Fisher information of the exact optics render over each corner's window, from central differences in the
+    position (x, y) and, for the nuisance version, in black, white, blur, rotation and skew; the sensor's
+    level-dependent variance (read + shot + 1/12 quantisation); clipped pixels carry no information.
+    Returns ``(crb_known (2, 2), crb_nuisance (2, 2))``.
+    """
+    from bridgecam.sim.optics import render_optics
+
+    base = dict(centre=np.asarray(centre, float), angle_deg=angle_deg, skew_deg=0.0, white=white, black=30.0, blur=1.0)
+    steps = {"x": 1e-3, "y": 1e-3, "black": 0.05, "white": 0.05, "blur": 1e-3, "angle_deg": 1e-3, "skew_deg": 1e-3}
+
+    def rend(name, h):
+        kw = dict(base)
+        if name == "x":
+            kw["centre"] = kw["centre"] + (h, 0.0)
+        elif name == "y":
+            kw["centre"] = kw["centre"] + (0.0, h)
+        else:
+            kw[name] = kw[name] + h
+        return render_optics(D_SHAPE, [_d_board(**kw)], optics, origin_xy_px=origin)
+
+    k = (1.0 / 255.0) if sensor.bits == 0 else sensor.full_scale / 255.0
+    board = _d_board(**base)
+    I0 = render_optics(D_SHAPE, [board], optics, origin_xy_px=origin)
+    G = {n: (rend(n, h) - rend(n, -h)) / (2 * h) * k for n, h in steps.items()}
+    var = sensor.variance_out(I0)
+    live = (I0 * k < sensor.full_scale) & (I0 > 0)
+    # rotation and skew move the corners (they turn about the plate centre): per corner, the derivative about the
+    # corner itself is the one with the corner's own motion removed
+    dc = {}
+    for n in ("angle_deg", "skew_deg"):
+        kw_p, kw_m = dict(base), dict(base)
+        kw_p[n] += steps[n]
+        kw_m[n] -= steps[n]
+        dc[n] = (_d_board(**kw_p).inner_corners_px() - _d_board(**kw_m).inner_corners_px()) / (2 * steps[n])
+    known, nuis = [], []
+    for ci, c in enumerate(board.inner_corners_px()):
+        x0 = int(np.rint(c[0])) - R - int(origin[0])
+        y0 = int(np.rint(c[1])) - R - int(origin[1])
+        sl = (slice(y0, y0 + 2 * R + 1), slice(x0, x0 + 2 * R + 1))
+        w = np.where(live[sl], 1.0 / var[sl], 0.0).ravel()
+        cols = []
+        for n in steps:
+            col = G[n][sl].ravel()
+            if n in dc:
+                col = col - dc[n][ci, 0] * G["x"][sl].ravel() - dc[n][ci, 1] * G["y"][sl].ravel()
+            cols.append(col)
+        J = np.stack(cols, axis=1)
+        F = J.T @ (J * w[:, None])
+        known.append(np.sqrt(np.diag(np.linalg.inv(F[:2, :2]))))
+        nuis.append(np.sqrt(np.diag(np.linalg.inv(F))[:2]))
+    return np.array(known), np.array(nuis)
+
+
+def part_d(rng, n_boards, n_frames):
+    """Model mismatch: RMS / CRB, bias and coverage per condition against the exact rendered truth."""
+    from bridgecam.sim.optics import render_optics
+
+    R = auto_half_window_px(D_SQUARE_PX)
+    rows = []
+    h264_note = None
+    for name, optics, sensor, bkw, origin, post in _d_conditions():
+        errs, crbs, crbs_n, sys_errs, n_total, n_ok = [], [], [], [], 0, 0
+        t0 = time.perf_counter()
+        writer = None
+        tmp = None
+        if post == "h264":
+            tmp = tempfile.TemporaryDirectory()
+            writer = _h264_writer(str(Path(tmp.name) / "v.mp4"), (D_SHAPE[1], D_SHAPE[0]))
+            if writer is None:
+                h264_note = "this OpenCV build has no H.264 encoder (VideoWriter avc1/H264/X264 do not open)"
+                rows.append({"condition": name, "skipped": h264_note, "limit": False})
+                tmp.cleanup()
+                continue
+        for _ in range(n_boards):
+            centre = np.array(origin) + (100.0, 65.0) + rng.uniform(-0.5, 0.5, 2)
+            angle = rng.uniform(-3.0, 3.0)
+            white = bkw.get("white", 220.0)
+            board = _d_board(centre, angle, white=white)
+            irr = render_optics(D_SHAPE, [board], optics, origin_xy_px=origin)
+            truth = board.inner_corners_px()
+            ck, cn = _d_crb(centre, angle, white, optics, sensor, origin, R)
+            crbs.append(ck)
+            crbs_n.append(cn)
+            # systematic error: the noise-free irradiance through the sensor's scale and clipping, not rounded
+            k = (1 / 255.0) if sensor.bits == 0 else sensor.full_scale / 255.0
+            clean = np.clip(irr * k, 0, sensor.full_scale)
+            o_px = (int(origin[0]), int(origin[1]))
+            f0 = fit_xcorners(clean, truth, R, origin_xy_px=o_px, full_scale=sensor.full_scale)
+            sys_errs.append(f0.xy_px - truth)
+            for _ in range(n_frames):
+                img = sensor.expose(irr, rng)
+                if post == "jpeg90":
+                    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 90])
+                    img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+                guess = truth + rng.uniform(-1.0, 1.0, truth.shape)
+                fit = fit_xcorners(img, guess, R, origin_xy_px=(int(origin[0]), int(origin[1])), noise_model="auto")
+                n_total += 2
+                n_ok += int(np.sum(fit.converged))
+                errs.append(fit.xy_px - truth)
+        e = np.concatenate(errs)
+        ok = np.all(np.isfinite(e), axis=1)
+        rms = float(np.sqrt(np.mean(e[ok] ** 2)))
+        crb = float(np.sqrt(np.mean(np.square(crbs))))
+        crb_n = float(np.sqrt(np.mean(np.square(crbs_n))))
+        bias = np.mean(e[ok], axis=0)
+        sys_e = np.concatenate(sys_errs)
+        sys_max = float(np.nanmax(np.abs(sys_e))) if np.any(np.isfinite(sys_e)) else float("nan")
+        limit = post is None
+        rows.append(
+            {
+                "condition": name,
+                "rms_axis_px": rms,
+                "crb_axis_px": crb,
+                "crb_nuisance_axis_px": crb_n,
+                "ratio_to_crb": rms / crb_n,
+                "systematic_max_abs_px": sys_max,
+                "bias_xy_px": [float(v) for v in bias],
+                "bias_se_px": rms / math.sqrt(max(int(ok.sum()), 1)),
+                "coverage": n_ok / max(n_total, 1),
+                "n_corners": n_total,
+                "limit": limit,
+                "pass": bool(rms / crb_n <= RMS_OVER_CRB_LIMIT and sys_max <= BIAS_LIMIT_PX) if limit else None,
+                "seconds": time.perf_counter() - t0,
+            }
+        )
+    return {"R": R, "rows": rows, "n_boards": n_boards, "n_frames": n_frames, "h264": h264_note}
+
+
+def format_part_d(d: dict) -> str:
+    lines = [
+        f"\n(d) model mismatch (sim/optics.py), exact rendered truth; 60 px squares, R = {d['R']}, read noise 2 DN "
+        f"(8-bit units), blur 1 px; {d['n_boards']} boards x {d['n_frames']} frames x 2 corners per condition; "
+        f"weighted fit with the noise estimated from the data (noise_model='auto'). Limits: RMS <= "
+        f"{RMS_OVER_CRB_LIMIT} x CRB, |bias| <= {BIAS_LIMIT_PX} px",
+        f"{'condition':40s} {'rms/axis':>9s} {'CRB':>8s} {'CRB_nui':>8s} {'ratio':>6s} {'sys|max|':>8s} "
+        f"{'bias x':>8s} {'bias y':>8s} {'(se)':>7s} {'cover':>6s} result",
+    ]
+    for r in d["rows"]:
+        if "skipped" in r:
+            lines.append(f"{r['condition']:40s} not measured: {r['skipped']}")
+            continue
+        res = "PASS" if r["pass"] else ("FAIL" if r["limit"] else "(no limit)")
+        lines.append(
+            f"{r['condition']:40s} {r['rms_axis_px']:9.5f} {r['crb_axis_px']:8.5f} {r['crb_nuisance_axis_px']:8.5f} "
+            f"{r['ratio_to_crb']:6.2f} {r['systematic_max_abs_px']:8.5f} {r['bias_xy_px'][0]:+8.5f} {r['bias_xy_px'][1]:+8.5f} {r['bias_se_px']:7.5f} "
+            f"{100 * r['coverage']:5.1f}% {res}"
+        )
+    lines += [
+        "    CRB: Fisher information of the exact render (finite differences) with the sensor's variance (read + shot",
+        "    + 1/12 DN^2 quantisation), clipped pixels excluded; CRB with the position alone unknown, CRB_nui with black,",
+        "    white, blur, rotation and skew unknown too (the bound for a detector that does not know them; the two agree",
+        "    unless clipping breaks the corner's symmetry). ratio = rms / CRB_nui. sys|max| = largest error on the",
+        "    noise-free image (scaled and clipped, not rounded): the model-mismatch bias, limit 0.002 px. bias x/y",
+        "    (se) = mean error of the noisy corners and its standard error. JPEG/H.264: CRB of the uncompressed frame.",
+    ]
+    return "\n".join(lines)
 
 
 # ------------------------------------------------------------------------------------------------- main
@@ -437,9 +674,25 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer samples (smoke run)")
     ap.add_argument("--seed", type=int, default=2024)
+    ap.add_argument("--speed", action="store_true", help="only Tracker.process frames/s for 10 targets")
+    ap.add_argument("--mismatch", action="store_true", help="only part (d): model mismatch (optics, sensor)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     rng = np.random.default_rng(args.seed)
+    if args.mismatch:
+        d = part_d(rng, *((2, 4) if args.quick else (3, 10)))
+        print(format_part_d(d))
+        out = OUT.parent / "corners_mismatch.json"
+        out.write_text(json.dumps({"d_mismatch": d, "seed": args.seed, "quick": args.quick}, indent=1, default=float))
+        print(f"\nwrote {out}")
+        return 0
+    if args.speed:
+        runs = [tracker_speed(rng, 300)["tracker_fps_10_targets"] for _ in range(3)]
+        print(
+            f"Tracker.process, 10 targets (1800x540 frames), 3 runs of 300 frames: "
+            f"{', '.join(f'{v:.0f}' for v in runs)} frames/s (best {max(runs):.0f})"
+        )
+        return 0
     n_a, f_a = (6, 4) if args.quick else (24, 6)
     n_b, f_b = (3, 3) if args.quick else (10, 4)
     t0 = time.perf_counter()
@@ -470,10 +723,13 @@ def main(argv: list[str] | None = None) -> int:
         "    chess-corners: detector + refiner on a 41x41 crop per corner; "
         "pyidi: per point per frame incl. its frame loop"
     )
+    d = part_d(rng, *((2, 4) if args.quick else (3, 10)))
+    print(format_part_d(d))
     res = {
         "a_accuracy": a,
         "b_sweep": b,
         "c_speed": c,
+        "d_mismatch": d,
         "seed": args.seed,
         "quick": args.quick,
         "runtime_s": time.perf_counter() - t0,

@@ -18,10 +18,17 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from bridgecam.detect.acquire import acquire_target, find_all_targets
-from bridgecam.detect.frameview import FrameShapeError, FrameView, FullFrame
-from bridgecam.detect.xcorner import CornerFit, auto_half_window_px, fit_xcorner_patches
-from bridgecam.schemas.site import SiteConfig, TargetConfig
+from bridgecam.detect.acquire import acquire_target, candidate_pairs, find_all_targets
+from bridgecam.detect.frameview import FrameShapeError, FrameView, FullFrame, RoiFrame
+from bridgecam.detect.xcorner import (
+    MIN_CONTRAST_DN,
+    CornerFit,
+    auto_half_window_px,
+    fit_xcorner_patches,
+    image_full_scale_dn,
+    noise_model_from_fit,
+)
+from bridgecam.schemas.site import DetectConfig, SiteConfig, TargetConfig
 from bridgecam.schemas.types import FrameObservations, TargetObservation, TargetStatus
 
 F64 = NDArray[np.float64]
@@ -30,8 +37,12 @@ log = logging.getLogger(__name__)
 SPACING_TOLERANCE = 0.2  # corner spacing must stay within 20 % of the reference spacing
 MAX_BASELINE_TURN_RAD = math.radians(10.0)  # baseline direction change vs the reference
 APPROX_SEARCH_HALF_PX = 300  # half-size of the first search around approx_xy_px when no region is configured
+APPROX_TOLERANCE_PX = 30.0  # how far an installer's approximate position may be off
+APPROX_GATE_PX = 120.0  # a plate farther than this (or 1.5 spacings) from the approximate position is not the target
+SIZE_TOLERANCE = 0.35  # a plate's corner spacing within +-35 % of the one expected from distance_m
 MAX_LOCATED_SIGMA_PX = 1.0  # a fit with a larger uncertainty is not a located corner at all
 _VELOCITY_GAIN = 0.7  # weight of the newest velocity measurement (alpha-beta style smoothing)
+_NOISE_GAIN = 0.1  # weight of the newest frame in the running level-dependent noise estimate
 
 
 @dataclass
@@ -64,21 +75,55 @@ def _bbox_region(
     return x0, y0, max(0, x1 - x0), max(0, y1 - y0)
 
 
+@dataclass(frozen=True)
+class TrackerSettings:
+    """What the tracker needs to know about a site: its targets, the detection settings and the camera geometry.
+
+    ``targets`` uses ``id``, ``approx_xy_px``, ``search_region_px``, ``distance_m`` and ``pattern``; ``detect`` the
+    ``[detect]`` table; ``focal_length_px`` turns a target's ``distance_m`` into its expected size in the image.
+    """
+
+    targets: tuple[TargetConfig, ...]
+    detect: DetectConfig
+    width_px: int
+    height_px: int
+    focal_length_px: float
+    camera_id: str = "cam0"
+
+    @staticmethod
+    def from_site(site: SiteConfig) -> TrackerSettings:
+        cam = site.camera
+        return TrackerSettings(
+            targets=tuple(site.targets),
+            detect=site.detect,
+            width_px=int(cam.width_px),
+            height_px=int(cam.height_px),
+            focal_length_px=float(cam.focal_length_px),
+            camera_id=cam.id,
+        )
+
+
 class Tracker:
     """Acquire and follow the targets of one camera (METHOD.md §1, §6).
 
     Parameters
     ----------
-    site : SiteConfig
-        Uses ``site.targets`` (``approx_xy_px``, ``search_region_px``), ``site.detect`` (``half_window_px``,
-        ``search_margin_px``, ``min_contrast_dn``, ``max_sigma_px``) and the camera's image size.
+    settings : TrackerSettings (or a SiteConfig, reduced to one with :meth:`TrackerSettings.from_site`)
     """
 
-    def __init__(self, site: SiteConfig) -> None:
-        self.site = site
-        self.shape_hw = (int(site.camera.height_px), int(site.camera.width_px))
-        self.detect = site.detect
-        self._tracks: dict[str, _Track] = {t.id: _Track(cfg=t) for t in site.targets}
+    def __init__(self, settings: TrackerSettings | SiteConfig) -> None:
+        if isinstance(settings, SiteConfig):
+            settings = TrackerSettings.from_site(settings)
+        self.settings = settings
+        self.shape_hw = (settings.height_px, settings.width_px)
+        self.detect = settings.detect
+        self._tracks: dict[str, _Track] = {t.id: _Track(cfg=t) for t in settings.targets}
+        self._full_scale: float | None = None  # full scale of the current frames (bit depth), DN
+        self._full_scale_by_dtype: dict[str, float] = {}  # latched per pixel type
+        self._dtype: str | None = None
+        self._focal_px = settings.focal_length_px
+        self._reasons: dict[str, str] = {}  # why a target is not acquired
+        self._noise: tuple[float, float] | None = None  # running (read variance, shot gain) for the weighted fit
 
     # ------------------------------------------------------------------ public API
     def process(self, frame: FrameView | NDArray[np.generic], seq: int, t_capture_ns: int) -> FrameObservations:
@@ -102,19 +147,26 @@ class Tracker:
         if tuple(frame.shape_hw) != self.shape_hw:
             raise FrameShapeError(
                 f"frame is {frame.shape_hw[1]}x{frame.shape_hw[0]} px but camera "
-                f"'{self.site.camera.id}' is {self.shape_hw[1]}x{self.shape_hw[0]} px"
+                f"'{self.settings.camera_id}' is {self.shape_hw[1]}x{self.shape_hw[0]} px"
             )
+        self._update_full_scale(frame)
         obs: dict[str, TargetObservation] = {}
         tracked = [tr for tr in self._tracks.values() if tr.tracking]
         self._track_batch(frame, seq, tracked, obs)
+        pending = []
         for tr in self._tracks.values():
-            if tr.cfg.id not in obs:
+            if tr.cfg.id in obs:
+                continue
+            if tr.status is TargetStatus.NOT_ACQUIRED and tr.corners is None and self._has_hint(tr):
+                pending.append(tr)
+            else:
                 self._search(frame, seq, tr, obs)
+        self._acquire_pending(frame, seq, pending, obs)
         self._auto_acquire(frame, seq, obs)
         for tr in self._tracks.values():
             if tr.cfg.id not in obs:  # not found anywhere
                 obs[tr.cfg.id] = TargetObservation(tr.cfg.id, tr.status)
-        ordered = {t.id: obs[t.id] for t in self.site.targets}
+        ordered = {t.id: obs[t.id] for t in self.settings.targets}
         return FrameObservations(seq=seq, t_capture_ns=t_capture_ns, targets=ordered)
 
     def rois(self) -> list[tuple[str, int, int, int, int]]:
@@ -141,7 +193,182 @@ class Tracker:
         """Current status name of every target."""
         return {tid: tr.status.name for tid, tr in self._tracks.items()}
 
+    # ------------------------------------------------------------------ first acquisition (matching)
+    def expected_spacing_px(self, cfg: TargetConfig) -> float | None:
+        """Corner spacing (px) a target should show from its ``distance_m`` and the camera's focal length.
+
+        Plates face the camera (METHOD.md §1): ``f_px * D / distance``; the sensor tilt changes it by a few %.
+        None when the distance is not configured.
+        """
+        if cfg.distance_m is None:
+            return None
+        return self._focal_px * cfg.pattern.corner_spacing_mm / (float(cfg.distance_m) * 1000.0)
+
+    def reasons(self) -> dict[str, str]:
+        """Why each target that is not acquired is not (ambiguous match, no plate of the expected size, ...)."""
+        return dict(self._reasons)
+
+    def _set_reason(self, tr: _Track, reason: str | None) -> None:
+        tid = tr.cfg.id
+        if reason is None:
+            self._reasons.pop(tid, None)
+        elif self._reasons.get(tid) != reason:
+            log.warning("target %s not acquired: %s", tid, reason)
+            self._reasons[tid] = reason
+
+    def _claimed(self, corners: F64, obs: dict[str, TargetObservation], spacing_px: float) -> str | None:
+        """The id of a target located in this frame on (about) the same plate, or None."""
+        for tid, o in obs.items():
+            if o.usable and float(np.min(np.hypot(*(o.corners_xy_px - corners).T))) < 0.5 * spacing_px:
+                return tid
+        return None
+
+    def _plates_for(
+        self, frame: FrameView, tr: _Track, obs: dict[str, TargetObservation]
+    ) -> tuple[list[tuple[float, F64]], str | None]:
+        """Unclaimed plates of a plausible size in a target's search region: ``[(cost_px, corners)]``, best first.
+
+        Cost: distance of the plate centre from the configured approximate position (px); without one, the size
+        mismatch ``|ln(d / d_expected)|`` (or 0 when no distance is configured either).
+        """
+        expected = self.expected_spacing_px(tr.cfg)
+        region = self._search_region(tr)
+        got = frame.get(*region)
+        if got is None or min(got[0].shape) < 16:
+            return [], "search region outside the frame"
+        img, origin = got
+        pairs = candidate_pairs(
+            img, expected, origin_xy_px=origin, min_contrast_dn=self.detect.min_contrast_dn * self.dn_scale
+        )
+        if not pairs:
+            return [], "no target found in the search region"
+        approx = None if tr.cfg.approx_xy_px is None else np.asarray(tr.cfg.approx_xy_px, dtype=np.float64)
+        out: list[tuple[float, F64]] = []
+        n_size = n_near = 0
+        for _score, c in pairs:
+            d = float(np.hypot(*(c[1] - c[0])))
+            size_err = abs(math.log(d / expected)) if expected is not None else 0.0
+            if size_err > math.log(1.0 + SIZE_TOLERANCE):
+                continue
+            n_size += 1
+            cost = float(np.hypot(*(c.mean(axis=0) - approx))) if approx is not None else size_err
+            if approx is not None and cost > max(APPROX_GATE_PX, 1.5 * d):
+                continue  # too far from the configured position to be this target
+            n_near += 1
+            if self._claimed(c, obs, d) is not None:
+                continue
+            out.append((cost, c))
+        out.sort(key=lambda t: t[0])
+        if not out:
+            size = f" ({expected:.0f} px spacing from distance_m)" if expected is not None else ""
+            if n_size == 0:
+                return [], f"no target of the expected size{size} in the search region"
+            if n_near == 0:
+                return [], f"no target of the expected size{size} near the approximate position"
+            return [], "the plate at the approximate position is another target's"
+        return out, None
+
+    def _acquire_pending(
+        self, frame: FrameView, seq: int, pending: list[_Track], obs: dict[str, TargetObservation]
+    ) -> None:
+        """First acquisition of targets with a configured position or region, never a swapped identity.
+
+        Each target's plates are ranked (:meth:`_plates_for`). A target takes its best plate only when the match
+        is clear: with an approximate position, the next plate is at least ``2 * APPROX_TOLERANCE_PX`` farther
+        (installer positions are off by up to ``APPROX_TOLERANCE_PX``); without one, it is the only plate of the
+        expected size in the region; and no other pending target wants the same plate as clearly. Otherwise the
+        target stays NOT_ACQUIRED, with the reason in :meth:`reasons` and the log; a plate claimed by a target
+        acquired in this frame is excluded in the next frame, so a clear neighbour is then taken.
+        """
+        choice: dict[str, tuple[float, F64, bool]] = {}
+        for tr in pending:
+            plates, why = self._plates_for(frame, tr, obs)
+            if not plates:
+                self._set_reason(tr, why)
+                continue
+            cost, c = plates[0]
+            if len(plates) > 1:
+                margin = 2.0 * APPROX_TOLERANCE_PX if tr.cfg.approx_xy_px is not None else math.inf
+                clear = plates[1][0] - cost >= margin
+            else:
+                clear = True
+            if not clear:
+                n = len(plates)
+                what = "approximate position" if tr.cfg.approx_xy_px is not None else "expected size and region"
+                self._set_reason(
+                    tr, f"ambiguous: {n} plates match its {what} (the nearest {plates[1][0] - cost:.0f} px apart)"
+                )
+                continue
+            choice[tr.cfg.id] = (cost, c, clear)
+        for tr in pending:
+            if tr.cfg.id not in choice:
+                continue
+            cost, c, _ = choice[tr.cfg.id]
+            rivals = [
+                tid for tid, (k, c2, _) in choice.items()
+                if tid != tr.cfg.id and float(np.max(np.hypot(*(c2 - c).T))) < 0.5 * float(np.hypot(*(c[1] - c[0])))
+            ]  # fmt: skip
+            if rivals:
+                self._set_reason(tr, f"ambiguous: the same plate is the best match of {', '.join(sorted(rivals))}")
+                continue
+            f = self._fit_region(frame, tr, c, None)
+            if not self._consistent(tr, f, None):
+                self._set_reason(tr, "the corner fit failed on the matched plate")
+                continue
+            self._set_reason(tr, None)
+            log.info("target %s acquired at %s", tr.cfg.id, np.round(f.xy_px, 1).tolist())
+            self._accept(tr, f, seq, obs, jumped=True)
+
     # ------------------------------------------------------------------ internals
+    def _update_full_scale(self, frame: FrameView) -> None:
+        """Latch the frames' full scale (8-bit, 10/12/16-bit, float in [0, 1]) from the pixel type and values.
+
+        The largest full scale seen so far per pixel type is kept (a dark frame does not lower it). When the
+        pixel type changes, the warm starts and the noise estimate (in the old units) are dropped.
+        """
+        if isinstance(frame, FullFrame):
+            arrays = [frame.image]
+        elif isinstance(frame, RoiFrame):
+            arrays = [a for _, _, a in frame.crops]
+        else:
+            arrays = []
+        if not arrays:
+            return
+        dtype = arrays[0].dtype.str
+        fs = max(image_full_scale_dn(a) for a in arrays)
+        if dtype != self._dtype:
+            if self._dtype is not None:
+                log.info("pixel type changed from %s to %s", self._dtype, dtype)
+                self._noise = None
+                for tr in self._tracks.values():
+                    tr.fit = None
+            self._dtype = dtype
+        self._full_scale_by_dtype[dtype] = max(self._full_scale_by_dtype.get(dtype, 0.0), fs)
+        self._full_scale = self._full_scale_by_dtype[dtype]
+
+    @property
+    def dn_scale(self) -> float:
+        """Factor from the configured 8-bit DN thresholds to the frames' units (1 for 8-bit, 1/255 for [0, 1])."""
+        return (255.0 if self._full_scale is None else self._full_scale) / 255.0
+
+    def _fit_kw(self) -> dict[str, object]:
+        fs = 255.0 if self._full_scale is None else self._full_scale
+        return {
+            "censor_dn": (0.0, fs),
+            "min_contrast_dn": MIN_CONTRAST_DN * self.dn_scale,
+            "noise_model": self._noise,
+        }
+
+    def _update_noise(self, fit: CornerFit) -> None:
+        est = noise_model_from_fit(fit)
+        if est is None:
+            return
+        if self._noise is None:
+            self._noise = est
+        else:
+            k = _NOISE_GAIN
+            self._noise = ((1 - k) * self._noise[0] + k * est[0], (1 - k) * self._noise[1] + k * est[1])
+
     def _half_window(self, spacing_px: float) -> int:
         if self.detect.half_window_px is not None:
             return int(self.detect.half_window_px)
@@ -188,7 +415,10 @@ class Tracker:
                         valid[i] = True
                     else:
                         patches[i] = 0.0
-            fit = fit_xcorner_patches(patches, origins, guesses, init=CornerFit.concatenate(inits), valid=valid)
+            fit = fit_xcorner_patches(
+                patches, origins, guesses, init=CornerFit.concatenate(inits), valid=valid, **self._fit_kw()
+            )
+            self._update_noise(fit)
             for k, (tr, pred) in enumerate(items):
                 f = fit.take([2 * k, 2 * k + 1])
                 if self._consistent(tr, f, pred):
@@ -202,7 +432,7 @@ class Tracker:
             return False
         # a flat (occluded) window can "converge" to a vanishing corner: demand a real contrast and a finite,
         # sub-pixel uncertainty (DOUBTFUL is for located corners of poor quality, not for absent ones)
-        if np.any(f.contrast_dn < 0.5 * self.detect.min_contrast_dn):
+        if np.any(f.contrast_dn < 0.5 * self.detect.min_contrast_dn * self.dn_scale):
             return False
         if not np.all(f.sigma_xy_px < MAX_LOCATED_SIGMA_PX):
             return False
@@ -234,7 +464,7 @@ class Tracker:
             if got is not None and got[0].shape == (size, size):
                 patches[c] = got[0]
                 valid[c] = True
-        fit = fit_xcorner_patches(patches, origins, corners, init=init, max_iter=20, valid=valid)
+        fit = fit_xcorner_patches(patches, origins, corners, init=init, max_iter=20, valid=valid, **self._fit_kw())
         # recentre once if the fit moved off its window centre (acquisition positions are rough)
         if np.all(fit.converged) and np.any(np.abs(fit.xy_px - (origins + R)) > 1.0):
             return self._fit_region_once(frame, fit, R)
@@ -250,7 +480,7 @@ class Tracker:
             if got is not None and got[0].shape == (size, size):
                 patches[c] = got[0]
                 valid[c] = True
-        return fit_xcorner_patches(patches, origins, prev.xy_px, init=prev, max_iter=20, valid=valid)
+        return fit_xcorner_patches(patches, origins, prev.xy_px, init=prev, max_iter=20, valid=valid, **self._fit_kw())
 
     def _acquire_in(
         self, frame: FrameView, tr: _Track, region: tuple[int, int, int, int], approx: F64 | None
@@ -266,7 +496,7 @@ class Tracker:
             None,
             None if approx is None else (float(approx[0]), float(approx[1])),
             origin_xy_px=origin,
-            min_contrast_dn=self.detect.min_contrast_dn,
+            min_contrast_dn=self.detect.min_contrast_dn * self.dn_scale,
             refine=False,
         )
         if corners is None:
@@ -284,6 +514,8 @@ class Tracker:
         around = pred if tr.corners is None else np.vstack([pred, tr.corners])  # prediction and last position
         region = _bbox_region(around, m, m, self.shape_hw)
         f = self._acquire_in(frame, tr, region, pred.mean(axis=0))
+        if f is not None and self._claimed(f.xy_px, obs, tr.ref_spacing_px) is not None:
+            f = None  # another target's plate: never take over an identity
         if f is None:
             self._set_lost(tr, region, obs)
             return
@@ -315,6 +547,8 @@ class Tracker:
         elif tr.cfg.approx_xy_px is not None:
             approx = np.asarray(tr.cfg.approx_xy_px, dtype=np.float64)
         f = self._acquire_in(frame, tr, region, approx)
+        if f is not None and self._claimed(f.xy_px, obs, float(np.hypot(*(f.xy_px[1] - f.xy_px[0])))) is not None:
+            f = None  # another target's plate: never take over an identity
         if f is None:
             if tr.status is TargetStatus.OUT_OF_IMAGE:
                 obs[tr.cfg.id] = TargetObservation(tr.cfg.id, TargetStatus.OUT_OF_IMAGE)
@@ -339,7 +573,7 @@ class Tracker:
         if got is None:
             return
         img, origin = got
-        found = find_all_targets(img, None, min_contrast_dn=self.detect.min_contrast_dn, refine=False)
+        found = find_all_targets(img, None, min_contrast_dn=self.detect.min_contrast_dn * self.dn_scale, refine=False)
         taken = [tr.corners for tr in self._tracks.values() if tr.corners is not None and tr.cfg.id in obs]
         free: list[F64] = []
         for c in found:
@@ -350,7 +584,25 @@ class Tracker:
             free.append(c)
         # reading order: left to right by plate columns (one spacing wide), top to bottom within a column
         free.sort(key=lambda c: (round(float(c[:, 0].mean()) / float(np.hypot(*(c[1] - c[0])))), float(c[:, 1].mean())))
-        for tr in pending:
+        sized = [tr for tr in pending if self.expected_spacing_px(tr.cfg) is not None]
+        for tr in sized:  # a configured distance identifies a plate by its size, when only one fits
+            exp = self.expected_spacing_px(tr.cfg)
+            assert exp is not None
+            fits = [
+                k for k, c in enumerate(free)
+                if abs(math.log(float(np.hypot(*(c[1] - c[0]))) / exp)) <= math.log(1.0 + SIZE_TOLERANCE)
+            ]  # fmt: skip
+            if len(fits) != 1:
+                what = "no plate" if not fits else f"{len(fits)} plates"
+                self._set_reason(tr, f"{what} of the expected size ({exp:.0f} px spacing) and no approximate position")
+                continue
+            f = self._fit_region(frame, tr, free[fits[0]], None)
+            if self._consistent(tr, f, None):
+                free.pop(fits[0])
+                self._set_reason(tr, None)
+                self._accept(tr, f, seq, obs, jumped=True)
+        pending = [tr for tr in pending if tr not in sized]
+        for tr in pending:  # no position and no distance: the documented reading-order convention
             for k, c in enumerate(free):
                 f = self._fit_region(frame, tr, c, None)
                 if self._consistent(tr, f, None):
@@ -377,7 +629,8 @@ class Tracker:
         tr.fit = f
         tr.search_region = None
         doubtful = bool(
-            np.any(f.contrast_dn < self.detect.min_contrast_dn) or np.any(f.sigma_xy_px > self.detect.max_sigma_px)
+            np.any(f.contrast_dn < self.detect.min_contrast_dn * self.dn_scale)
+            or np.any(f.sigma_xy_px > self.detect.max_sigma_px)
         )
         tr.status = TargetStatus.DOUBTFUL if doubtful else TargetStatus.OK
         obs[tr.cfg.id] = TargetObservation(
