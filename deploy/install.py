@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import re
+import shutil
 import subprocess
 import sys
 import tomllib
@@ -99,7 +100,12 @@ def pip_arguments(requests: list[str], dists: dict[str, Distribution], editable:
     for name, extras in sorted(closure(requests, dists).items()):
         folder = str(dists[name].folder)
         target = f"{folder}[{','.join(sorted(extras))}]" if extras else folder
-        args += ["-e", target] if editable else [target]
+        if editable:
+            args += ["-e", target]
+        else:
+            # the plain folder too: pip before 24 resolves `folder[extra]` alone, for another distribution's
+            # plain requirement on it, against the index only ("No matching distribution")
+            args += [folder, target] if extras else [folder]
     return args
 
 
@@ -119,6 +125,11 @@ def main(argv: list[str] | None = None) -> int:
     if a.dry_run:
         print(" ".join(cmd))
         return 0
+    if not a.editable:
+        # setuptools builds a wheel from <folder>/build/lib, which keeps files since removed from the folder:
+        # start each build clean so an install holds exactly what the folder holds
+        for name in closure(a.services, local_distributions()):
+            shutil.rmtree(local_distributions()[name].folder / "build", ignore_errors=True)
     return subprocess.call(cmd)
 
 

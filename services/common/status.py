@@ -227,6 +227,7 @@ class StatusMonitor:
         self._health_key = f"{PREFIX}/{b}/*/health/*" if bridge else all_bridges("health")
         self._events_key = f"{PREFIX}/{b}/*/events" if bridge else all_bridges("events")
         self._subs: list[Any] = []
+        self._threads: list[threading.Thread] = []
 
     def start(self) -> StatusMonitor:
         liveliness = self.session.liveliness()
@@ -243,8 +244,21 @@ class StatusMonitor:
         )
         self._subs = [live_sub, health_sub, events_sub]
         for sub, fn in ((live_sub, self._on_token), (health_sub, self._on_health), (events_sub, self._on_events)):
-            threading.Thread(target=self._drain, args=(sub, fn), daemon=True, name="status-rx").start()
+            t = threading.Thread(target=self._drain, args=(sub, fn), daemon=True, name="status-rx")
+            t.start()
+            self._threads.append(t)
         return self
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        """Undeclare the subscribers (which ends their channels) and join the receive threads, before the session
+        closes: a thread still blocked in ``recv`` at interpreter exit aborts the process."""
+        for sub in self._subs:
+            try:
+                sub.undeclare()
+            except Exception as exc:
+                log.debug("status: undeclare: %s", exc)
+        for t in self._threads:
+            t.join(timeout_s)
 
     def _drain(self, sub: Any, fn: Any) -> None:
         while True:
@@ -299,16 +313,19 @@ def run(args: argparse.Namespace) -> int:
     board = StatusBoard(stale_s=args.stale_s)
     with zenoh.open(zenoh_config(args)) as session:
         mon = StatusMonitor(session, board, args.bridge).start()
-        mon.wait_for_health(args.wait_s)
-        while True:
-            snap = board.snapshot(bridge=args.bridge)
-            if args.json:
-                sys.stdout.write(json.dumps(snap, sort_keys=True) + "\n")
-            else:
-                if args.watch and sys.stdout.isatty():
-                    sys.stdout.write("\x1b[H\x1b[2J")
-                sys.stdout.write(render_table(snap) + "\n")
-            sys.stdout.flush()
-            if not args.watch:
-                return 0
-            time.sleep(args.interval_s)
+        try:
+            mon.wait_for_health(args.wait_s)
+            while True:
+                snap = board.snapshot(bridge=args.bridge)
+                if args.json:
+                    sys.stdout.write(json.dumps(snap, sort_keys=True) + "\n")
+                else:
+                    if args.watch and sys.stdout.isatty():
+                        sys.stdout.write("\x1b[H\x1b[2J")
+                    sys.stdout.write(render_table(snap) + "\n")
+                sys.stdout.flush()
+                if not args.watch:
+                    return 0
+                time.sleep(args.interval_s)
+        finally:
+            mon.stop()
