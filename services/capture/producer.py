@@ -20,21 +20,40 @@ from numpy.typing import NDArray
 from bridgecam.capture.sources import BadFrame, Frame, open_source
 from bridgecam.schemas.messages import RoiCrop
 from bridgecam.schemas.regions import Region, merge_regions
-from bridgecam.schemas.site import SiteConfig
+from bridgecam.schemas.site import SiteConfig, SourceConfig, TargetConfig
 
-__all__ = ["Captured", "Producer", "Region", "initial_regions", "merge_regions", "thumbnail_jpeg"]
+__all__ = ["CaptureSettings", "Captured", "Producer", "Region", "initial_regions", "merge_regions", "thumbnail_jpeg"]
 
 log = logging.getLogger(__name__)
 
 
-def initial_regions(site: SiteConfig, margin_px: int = 400) -> list[Region]:
+@dataclass(frozen=True)
+class CaptureSettings:
+    """What capture needs to know about a site: its source, the camera's size and rate, and the targets (their
+    search regions or approximate positions, for the regions sent before detect asks for any)."""
+
+    source: SourceConfig
+    width_px: int
+    height_px: int
+    fps: float
+    targets: tuple[TargetConfig, ...]
+
+    @staticmethod
+    def from_site(site: SiteConfig) -> CaptureSettings:
+        cam = site.camera
+        return CaptureSettings(site.source, int(cam.width_px), int(cam.height_px), float(cam.fps), tuple(site.targets))
+
+
+def initial_regions(settings: CaptureSettings | SiteConfig, margin_px: int = 400) -> list[Region]:
     """Regions sent before detect has asked for any: each target's search region (or approx position +- margin).
 
     A target with neither gives the whole frame (acquisition from the whole image).
     """
-    W, H = site.camera.width_px, site.camera.height_px
+    if isinstance(settings, SiteConfig):
+        settings = CaptureSettings.from_site(settings)
+    W, H = settings.width_px, settings.height_px
     out: list[Region] = []
-    for t in site.targets:
+    for t in settings.targets:
         if t.search_region_px is not None:
             x0, y0, w, h = (int(v) for v in t.search_region_px)
             out.append((x0, y0, w, h))
@@ -59,26 +78,31 @@ class Captured:
 class Producer:
     """Frames of the site's source, as full images or as crops of requested regions."""
 
-    def __init__(self, site: SiteConfig, n_frames: int | None = None, roi: bool = False, seed: int = 0) -> None:
-        self.site = site
+    def __init__(
+        self, settings: CaptureSettings | SiteConfig, n_frames: int | None = None, roi: bool = False, seed: int = 0
+    ) -> None:
+        if isinstance(settings, SiteConfig):
+            settings = CaptureSettings.from_site(settings)
+        self.settings = settings
         self.roi = roi
-        self.shape_hw = (site.camera.height_px, site.camera.width_px)
+        self.shape_hw = (settings.height_px, settings.width_px)
         self.frames = 0
         self.bad = 0
         self._scene: Any = None
         self._it: Iterator[Frame | BadFrame] | None = None
-        if n_frames is None and site.source.duration_s is not None:
-            n_frames = int(round(site.source.duration_s * site.camera.fps))
-        if site.source.kind == "synthetic":
+        src = settings.source
+        if n_frames is None and src.duration_s is not None:
+            n_frames = int(round(src.duration_s * settings.fps))
+        if src.kind == "synthetic":
             from bridgecam.sim.scenarios import get_scenario
 
-            self._scene = get_scenario(site.source.scenario)
+            self._scene = get_scenario(src.scenario)
             self.n_frames = self._scene.n_frames if n_frames is None else min(n_frames, self._scene.n_frames)
             self._seed = seed
             # synthetic capture times start now (the scene's own clock is relative), like a live camera's
             self._t_offset_ns = time.time_ns() - int(self._scene.t_ns(0))
         else:
-            self._it = open_source(site, n_frames)
+            self._it = open_source(src, settings.fps, n_frames)
             self.n_frames = n_frames if n_frames is not None else -1
         self._i = 0
 
@@ -113,7 +137,7 @@ class Producer:
             return Captured(item.seq, item.t_capture_ns, image=item.image)
         crops = [
             RoiCrop(f"r{k}", x0, y0, np.ascontiguousarray(item.image[y0 : y0 + h, x0 : x0 + w]))
-            for k, (x0, y0, w, h) in enumerate(regs or initial_regions(self.site))
+            for k, (x0, y0, w, h) in enumerate(regs or initial_regions(self.settings))
         ]
         return Captured(item.seq, item.t_capture_ns, crops=crops)
 
@@ -130,7 +154,7 @@ class Producer:
             return Captured(i, t, image=scene.render(i, rng=rng))
         crops = [
             RoiCrop(f"r{k}", x0, y0, scene.render(i, region=(x0, y0, w, h), rng=rng))
-            for k, (x0, y0, w, h) in enumerate(regs or initial_regions(self.site))
+            for k, (x0, y0, w, h) in enumerate(regs or initial_regions(self.settings))
         ]
         return Captured(i, t, crops=crops)
 

@@ -13,7 +13,7 @@ import logging
 import sys
 import time
 
-from bridgecam.capture.producer import Producer, Region, thumbnail_jpeg
+from bridgecam.capture.producer import CaptureSettings, Producer, Region, thumbnail_jpeg
 from bridgecam.common.runtime import EXIT_ERROR, Message
 from bridgecam.common.svcargs import EXIT_CONFIG, add_service_arguments, load_site_or_exit, make_service
 from bridgecam.schemas import messages
@@ -43,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
     if site is None:
         return EXIT_CONFIG
     try:
-        producer = Producer(site, n_frames=args.frames, roi=args.roi)
+        producer = Producer(CaptureSettings.from_site(site), n_frames=args.frames, roi=args.roi)
     except Exception as exc:  # SourceError, unknown scenario: a clear message, no traceback
         print(f"error: cannot open the source: {exc}", file=sys.stderr, flush=True)
         return EXIT_CONFIG

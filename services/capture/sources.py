@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from bridgecam.schemas.site import SiteConfig
+from bridgecam.schemas.site import SourceConfig
 
 log = logging.getLogger(__name__)
 
@@ -173,10 +173,8 @@ def synthetic_frames(
         yield Frame(i, t, scene.render(i, rng=rng), f"{scenario}#{i}")
 
 
-def open_source(site: SiteConfig, n_frames: int | None = None) -> Iterator[Frame | BadFrame]:
-    """The source configured for a site."""
-    src = site.source
-    fps = site.camera.fps
+def open_source(src: SourceConfig, fps: float, n_frames: int | None = None) -> Iterator[Frame | BadFrame]:
+    """The frames of source ``src`` (a site's ``[source]``); ``fps`` times a source that has no clock of its own."""
     if src.kind == "folder":
         assert src.path is not None
         it: Iterator[Frame | BadFrame] = folder_frames(src.path, fps)

@@ -47,7 +47,7 @@ from numpy.typing import NDArray
 from bridgecam.compensate import fullpose, modelselect, paper, scale, tiltcheck
 from bridgecam.compensate.datum import Datum, average_datum
 from bridgecam.schemas.camera import CameraModel
-from bridgecam.schemas.site import CompensationMethod, SiteConfig, UnitConfig
+from bridgecam.schemas.site import CompensationConfig, CompensationMethod, SiteConfig, TargetConfig, UnitConfig
 from bridgecam.schemas.types import CameraMotion, DispFlag, Displacement, FrameObservations, FrameResult, TargetStatus
 
 F64 = NDArray[np.float64]
@@ -156,16 +156,36 @@ def smooth_dz(hist: deque[tuple[float, float, float]] | F64, t_s: float) -> tupl
     return float(coef[0]), float(cov[0, 0])
 
 
+@dataclass(frozen=True)
+class CompensatorSettings:
+    """What the compensator needs to know about a site: the camera model, the units, the targets (``id``,
+    ``role``, ``pattern``) and the ``[compensation]`` table."""
+
+    camera: CameraModel
+    units: tuple[UnitConfig, ...]
+    targets: tuple[TargetConfig, ...]
+    compensation: CompensationConfig
+
+    @staticmethod
+    def from_site(site: SiteConfig) -> CompensatorSettings:
+        return CompensatorSettings(
+            camera=site.camera.model(),
+            units=tuple(site.units),
+            targets=tuple(site.targets),
+            compensation=site.compensation,
+        )
+
+
 class Compensator:
     """Scale factors, uncorrected displacement, paper and full-pose compensation, per unit, frame by frame.
 
     Parameters
     ----------
-    site : SiteConfig
-        Units, targets and ``compensation`` (method, also_compute, degenerate_ratio, tilt_check_tolerance_deg,
+    settings : CompensatorSettings (or a SiteConfig, reduced with :meth:`CompensatorSettings.from_site`)
+        Camera model, units, targets and ``compensation`` (method, also_compute, degenerate_ratio, tilt_check_tolerance_deg,
         weak_components, out_of_plane, out_of_plane_window_s, model_window_frames, model_burst_z, datum_frames).
     camera : CameraModel or None
-        The camera; ``site.camera.model()`` when None.
+        Overrides ``settings.camera`` (the evaluation's exact camera, for example).
     haze_window_frames : int
         Rolling window of the haze indicator.
     haze_threshold_mm : float
@@ -181,7 +201,7 @@ class Compensator:
 
     def __init__(
         self,
-        site: SiteConfig,
+        settings: CompensatorSettings | SiteConfig,
         camera: CameraModel | None = None,
         haze_window_frames: int = 30,
         haze_threshold_mm: float = 0.2,
@@ -189,9 +209,11 @@ class Compensator:
         use_doubtful: bool = False,
         datums: Mapping[str, Datum] | None = None,
     ) -> None:
-        self.site = site
-        self.camera = camera if camera is not None else site.camera.model()
-        comp = site.compensation
+        if isinstance(settings, SiteConfig):
+            settings = CompensatorSettings.from_site(settings)
+        self.config = settings
+        self.camera = camera if camera is not None else settings.camera
+        comp = settings.compensation
         methods = [comp.method.value] + [m.value for m in comp.also_compute]
         self.methods: list[str] = list(dict.fromkeys(methods))
         self.settings = comp
@@ -204,8 +226,8 @@ class Compensator:
         self.haze_threshold_mm = float(haze_threshold_mm)
         self.large_sigma_mm = float(large_sigma_mm)
         self.use_doubtful = use_doubtful
-        self._role = {t.id: t.role.value for t in site.targets}
-        self._spacing = {t.id: t.pattern.corner_spacing_mm for t in site.targets}
+        self._role = {t.id: t.role.value for t in settings.targets}
+        self._spacing = {t.id: t.pattern.corner_spacing_mm for t in settings.targets}
         self._target_state: dict[str, str] = {}
         self.reset_reference()
         for d in (datums or {}).values():
@@ -216,7 +238,7 @@ class Compensator:
         """Forget every unit's datum; the next ``datum_frames`` frames where a unit is all OK become its datum."""
         self._units = [
             _UnitState(unit=u, ids=list(u.references) + list(u.measuring), n_ref=len(u.references))
-            for u in self.site.units
+            for u in self.config.units
         ]
 
     @property
@@ -248,7 +270,7 @@ class Compensator:
     def process(self, obs: FrameObservations) -> FrameResult:
         """Compensate one frame (see the module docstring)."""
         events: list[Event] = []
-        states = {t.id: self._status(obs, t.id) for t in self.site.targets}
+        states = {t.id: self._status(obs, t.id) for t in self.config.targets}
         self._target_events(obs, states, events)
         disp: list[Displacement] = []
         motion: list[CameraMotion] = []
@@ -265,7 +287,7 @@ class Compensator:
         return "doubtful" if o.status is TargetStatus.DOUBTFUL else "ok"
 
     def _target_events(self, obs: FrameObservations, states: dict[str, str], events: list[Event]) -> None:
-        for t in self.site.targets:
+        for t in self.config.targets:
             new = states[t.id]
             old = self._target_state.get(t.id)
             if old is None:

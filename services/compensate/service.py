@@ -12,7 +12,7 @@ import logging
 from bridgecam.common.runtime import Message
 from bridgecam.common.svcargs import EXIT_CONFIG, add_service_arguments, load_site_or_exit, make_service
 from bridgecam.compensate.alarms import AlarmState
-from bridgecam.compensate.compensator import Compensator
+from bridgecam.compensate.compensator import Compensator, CompensatorSettings
 from bridgecam.schemas import messages
 
 log = logging.getLogger("bridgecam.compensate")
@@ -36,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
     site = load_site_or_exit(args.site)
     if site is None:
         return EXIT_CONFIG
-    comp = Compensator(site)
+    comp = Compensator(CompensatorSettings.from_site(site))
     alarms = AlarmState(list(site.alarms))
     bridge, camera = site.bridge, site.camera.id
     with make_service("compensate", site, args) as svc:
