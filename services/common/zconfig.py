@@ -97,6 +97,10 @@ def _split_env(value: str | None) -> list[str] | None:
     return [v.strip() for v in value.split(",") if v.strip()]
 
 
+BLOCK_WAIT_US = 300_000_000
+"""How long a BLOCK send may wait for the link before zenoh closes it, µs (zenoh's default: 5 s)."""
+
+
 def _insert(conf: zenoh.Config, key: str, value: Any, origin: str) -> None:
     try:
         conf.insert_json5(key, json.dumps(value))
@@ -161,6 +165,11 @@ def zenoh_config(
         {"period_init_ms": 100, "period_max_ms": RETRY_MAX_MS, "period_increase_factor": 2},
         "connect retry",
     )
+
+    # BLOCK (frames, records) pushes back on the producer; zenoh closes a link whose BLOCK send has waited longer
+    # than this (default 5 s), losing what was in flight. A consumer that pauses longer (a first JIT compile, a
+    # busy machine) must slow the producer, not cut the link: wait up to 5 min (--cfg can change it).
+    _insert(conf, "transport/link/tx/queue/congestion_control/block/wait_before_close", BLOCK_WAIT_US, "block wait")
 
     scouting = _get(args, "multicast_scouting")
     if scouting is None and not path:
