@@ -14,8 +14,9 @@ $(BIN)/python:
 # with the test extras; deploy/install.py follows their dependencies on each other to their folders.
 PYPROJECTS := $(wildcard schemas/pyproject.toml services/*/pyproject.toml sim/pyproject.toml app/pyproject.toml)
 
-$(STAMP): $(PYPROJECTS) deploy/install.py | $(BIN)/python
+$(STAMP): $(PYPROJECTS) deploy/install.py deploy/precompile.py | $(BIN)/python
 	$(BIN)/python deploy/install.py --editable 'bridgecam[test]' --quiet
+	$(BIN)/python deploy/precompile.py
 	touch $(STAMP)
 
 install: $(STAMP)

@@ -42,7 +42,11 @@ STALL_S = 30.0  # after the source finished and capture exited: this long withou
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="data/demo", help="output folder (cleaned first)")
-    p.add_argument("--scenario", default="bridge-model")
+    p.add_argument(
+        "--scenario",
+        default="bridge-model-point",
+        help="synthetic scenario (default: the bridge model, its sensor sampling at pixel centres: exact and fast)",
+    )
     p.add_argument("--seconds", type=float, default=20.0, help="seconds of data")
     p.add_argument("--full-frames", action="store_true", help="send full frames instead of regions of interest")
     p.add_argument("--web", action="store_true", help="serve the rerun web viewer instead of writing an .rrd")

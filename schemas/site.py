@@ -171,7 +171,16 @@ class DetectConfig(_Strict):
         default=64,
         ge=4,
         le=2000,
-        description="ROI mode: margin around a tracked target's corner-fit windows in the regions capture sends",
+        description=(
+            "ROI mode: the widest margin around a tracked target's corner-fit windows in the regions capture sends "
+            "(right after acquisition or a jump; it narrows while the prediction is good)"
+        ),
+    )
+    roi_min_margin_px: int = Field(
+        default=4,
+        ge=1,
+        le=2000,
+        description="ROI mode: the narrowest margin, while the constant-velocity prediction is good",
     )
     min_contrast_dn: float = Field(default=15.0, gt=0, description="doubtful below this black-white contrast")
     max_sigma_px: float = Field(default=0.25, gt=0, description="doubtful when a corner's uncertainty is above this")

@@ -32,7 +32,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cached_property, lru_cache
 
 import numba as nb
 import numpy as np
@@ -104,11 +104,19 @@ class BoardSpec:
 
     def plate_polygon_px(self) -> F64:
         """The plate outline in the image, ``(4, 2)`` px."""
-        w, h = self.cols * self.square_mm, self.rows * self.square_mm
-        return self.map_mm(np.array([[0.0, 0.0], [w, 0.0], [w, h], [0.0, h]]))
+        return self._plate_px.copy()
 
     def white_polygons_px(self) -> list[F64]:
         """The white squares in the image, each ``(4, 2)`` px (square (i, j) is white when i + j is odd)."""
+        return [p.copy() for p in self._whites_px]
+
+    @cached_property
+    def _plate_px(self) -> F64:
+        w, h = self.cols * self.square_mm, self.rows * self.square_mm
+        return self.map_mm(np.array([[0.0, 0.0], [w, 0.0], [w, h], [0.0, h]]))
+
+    @cached_property
+    def _whites_px(self) -> list[F64]:
         s = self.square_mm
         out = []
         for j in range(self.rows):
@@ -192,11 +200,11 @@ def _ccw(poly: F64) -> F64:
     """The polygon with counter-clockwise orientation in the (x right, y down) frame's cross-product sense."""
     if not np.all(np.isfinite(poly)):
         raise RenderError("polygon vertices must be finite")
-    x, y = poly[:, 0], poly[:, 1]
-    area2 = float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
+    nxt = np.concatenate([poly[1:], poly[:1]])
+    area2 = float(np.sum(poly[:, 0] * nxt[:, 1] - nxt[:, 0] * poly[:, 1]))
     if area2 == 0.0:
         raise RenderError("degenerate polygon (zero area)")
-    if np.any(np.all(poly == np.roll(poly, -1, axis=0), axis=1)):
+    if ((poly[:, 0] == nxt[:, 0]) & (poly[:, 1] == nxt[:, 1])).any():
         raise RenderError("degenerate polygon (repeated vertex)")
     return poly if area2 > 0 else poly[::-1].copy()
 
@@ -657,14 +665,23 @@ def render(
             if dx != 0.0 or dy != 0.0:
                 b = board.shifted(float(dx), float(dy))
         sig = float(b.blur_sigma_px)
-        plate = polygon_coverage(b.plate_polygon_px(), sig, origin, (H, W), n_gl)
+        plate_px = b._plate_px
+        reach = CUT_SIGMA * sig + 1.0  # the blurred footprint's reach beyond the plate
+        if (
+            plate_px[:, 0].max() + reach < origin[0]
+            or plate_px[:, 0].min() - reach > origin[0] + W - 1
+            or plate_px[:, 1].max() + reach < origin[1]
+            or plate_px[:, 1].min() - reach > origin[1] + H - 1
+        ):
+            continue  # misses the grid (a region render of a far-away board)
+        plate = polygon_coverage(plate_px, sig, origin, (H, W), n_gl)
         if plate is None:
             continue
         rs, cs, cov = plate
         sub = img[rs, cs]
         sub *= 1.0 - cov
         sub += b.black_dn * cov
-        for poly in b.white_polygons_px():
+        for poly in b._whites_px:
             white = polygon_coverage(poly, sig, origin, (H, W), n_gl)
             if white is not None:
                 wr, wc, wcov = white
@@ -678,3 +695,12 @@ def render(
     if not quantize:
         return img
     return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+# ---------------------------------------------------------------------------------------------- warm-up
+def warm_up() -> F64:
+    """Compile (or load from numba's cache) the rendering kernels on one small board; returns its float image."""
+    H = np.array([[0.3, 0.0, 2.0], [0.0, 0.3, 2.0], [0.0, 0.0, 1.0]])
+    img = render((64, 94), [BoardSpec(H, blur_sigma_px=1.0)], quantize=False)
+    assert isinstance(img, np.ndarray)
+    return img

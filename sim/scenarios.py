@@ -385,11 +385,10 @@ def bridge_model(
         target_motion=tm,
         haze=_haze(haze),
         seed=seed,
-        name="bridge-model",
+        **{"name": "bridge-model", **kw},
         camera_spec=spec,
         units=[UnitSpec("U1", ("T1", "T5"), ("T2", "T3", "T4"))],
         description=bridge_model.__doc__ or "",
-        **kw,
     )
 
 
@@ -528,6 +527,8 @@ SCENARIOS: dict[str, Callable[..., Scene]] = {
     "three-refs": three_refs,
     "two-span": two_span,
     "conventional": conventional,
+    # the bridge model seen by a sensor that samples at pixel centres: exact, and fast enough for the live demo
+    "bridge-model-point": lambda **kw: bridge_model(**{"pixel_aperture": "point", "name": "bridge-model-point", **kw}),
 }
 """Scenario name -> factory; every factory takes keyword overrides only."""
 

@@ -14,6 +14,7 @@ projectively). Heat-haze jitter moves the image but not the truth.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Literal
@@ -175,6 +176,11 @@ class Scene:
     square_mm: float = 100.0
     t0_ns: int = 1_700_000_000_000_000_000
     description: str = ""
+    pixel_aperture: Literal["area", "point"] = "area"
+    """How a pixel samples the PSF-blurred irradiance: ``"area"`` integrates it over the pixel (100 % fill
+    factor, the default); ``"point"`` samples it at the pixel centre, the exact image of a sensor with small
+    apertures (the optics' Gaussian PSF is then the whole PSF). Both are exact; ``"point"`` renders several
+    times faster (one evaluation per pixel instead of a Gauss-Legendre grid)."""
     _haze_cache: F64 | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -337,20 +343,48 @@ class Scene:
         shot, then quantisation) covers the whole output. The default noise generator is seeded by
         ``(seed, i)``, so a frame and any crop of it carry the same noise only when rendered the same way.
         """
-        self._check_frame(i)
         W, H = self.camera.width_px, self.camera.height_px
-        if region is None:
-            x0, y0, w, h = 0, 0, W, H
-        else:
-            x0, y0, w, h = (int(v) for v in region)
-            if w <= 0 or h <= 0:
-                raise SceneError(f"region {region}: width and height must be positive")
+        return self.render_regions(i, [(0, 0, W, H) if region is None else region], rng=rng)[0]
+
+    def render_regions(
+        self, i: int, regions: Sequence[tuple[int, int, int, int]], rng: np.random.Generator | None = None
+    ) -> list[NDArray[np.uint8]]:
+        """Render the crops ``regions`` (each ``(x0, y0, w, h)`` px) of frame ``i``, exactly as :meth:`render`
+        renders each one, with the frame's geometry computed once (region-of-interest capture renders only what
+        it sends)."""
+        self._check_frame(i)
+        boxes = [tuple(int(v) for v in r) for r in regions]
+        for r in boxes:
+            if r[2] <= 0 or r[3] <= 0:
+                raise SceneError(f"region {r}: width and height must be positive")
         rng = np.random.default_rng([self.seed, i]) if rng is None else rng
         boards = self.boards(i)
         hz = self.haze_px()
-        jitter = None
-        if hz is not None:
-            jitter = [tuple(hz[k, i]) for k in self.board_order()]
+        jitter = None if hz is None else [tuple(hz[k, i]) for k in self.board_order()]
+        footprints = []
+        for k, b in enumerate(boards):
+            dx, dy = jitter[k] if jitter is not None else (0.0, 0.0)
+            poly = b.plate_polygon_px() + np.array([dx, dy])
+            m = 7.0 * b.blur_sigma_px + 2.0
+            footprints.append(
+                (
+                    int(math.floor(poly[:, 0].min() - m)),
+                    int(math.floor(poly[:, 1].min() - m)),
+                    int(math.ceil(poly[:, 0].max() + m)) + 1,
+                    int(math.ceil(poly[:, 1].max() + m)) + 1,
+                )
+            )
+        return [self._render_box(box, boards, footprints, jitter, rng) for box in boxes]
+
+    def _render_box(
+        self,
+        box: tuple[int, ...],
+        boards: list[BoardSpec],
+        footprints: list[tuple[int, int, int, int]],
+        jitter: list[tuple[float, float]] | None,
+        rng: np.random.Generator,
+    ) -> NDArray[np.uint8]:
+        x0, y0, w, h = box
         # background with noise: quantised Gaussian drawn through a 16-bit inverse-CDF lookup table (vectorised)
         bg = float(self.background_dn)
         std_bg = math.sqrt(self.read_noise_dn**2 + self.shot_noise_gain * max(bg, 0.0))
@@ -359,14 +393,9 @@ class Scene:
         else:
             out = np.full((h, w), int(np.clip(round(bg), 0, 255)), dtype=np.uint8)
         # each target's footprint: exact render (noise-free float) then its own noise, pasted over the background
-        for k, b in enumerate(boards):
-            dx, dy = jitter[k] if jitter is not None else (0.0, 0.0)
-            poly = b.plate_polygon_px() + np.array([dx, dy])
-            m = 7.0 * b.blur_sigma_px + 2.0
-            bx0 = max(x0, int(math.floor(poly[:, 0].min() - m)))
-            by0 = max(y0, int(math.floor(poly[:, 1].min() - m)))
-            bx1 = min(x0 + w, int(math.ceil(poly[:, 0].max() + m)) + 1)
-            by1 = min(y0 + h, int(math.ceil(poly[:, 1].max() + m)) + 1)
+        for fx0, fy0, fx1, fy1 in footprints:
+            bx0, by0 = max(x0, fx0), max(y0, fy0)
+            bx1, by1 = min(x0 + w, fx1), min(y0 + h, fy1)
             if bx0 >= bx1 or by0 >= by1:
                 continue
             # include every board overlapping this box so overlaps are painted in order
@@ -380,6 +409,7 @@ class Scene:
                 rng=rng,
                 quantize=True,
                 jitter_xy_px=jitter,
+                n_gl=1 if self.pixel_aperture == "point" else None,
             )
             out[by0 - y0 : by1 - y0, bx0 - x0 : bx1 - x0] = sub
         return out

@@ -105,13 +105,40 @@ def test_roi_frames_give_the_same_corners_as_full_frames():
         offs = [np.array([0.5 * seq, 0.2 * seq]), np.array([0.1 * seq, -0.3 * seq])]
         img, _ = _frame(offs, rng)
         regions = roi.rois()
-        assert len(regions) == 2 and all(w * h < H * W for _, _, _, w, h in regions)
+        assert {r[0] for r in regions} == {"T0", "T1"} and all(w * h < H * W for _, _, _, w, h in regions)
         crops = [(x0, y0, img[y0 : y0 + h, x0 : x0 + w].copy()) for _, x0, y0, w, h in regions]
         a = full.process(FullFrame(img), seq, 0)
         b = roi.process(RoiFrame(crops, (H, W)), seq, 0)
         for k in a.targets:
             assert b.targets[k].status is TargetStatus.OK
             np.testing.assert_allclose(b.targets[k].corners_xy_px, a.targets[k].corners_xy_px, atol=1e-5)
+
+
+def test_roi_margin_narrows_while_the_prediction_holds_and_widens_after_a_jump():
+    """Steady tracking asks for one tight window per corner; a jump widens the margin again, lossless."""
+    rng = np.random.default_rng(6)
+    tr = Tracker(_site(roi_margin_px=40, roi_min_margin_px=3))
+    R = tr._half_window(SQUARE)
+    statuses, margins, areas = [], [], []
+    for seq in range(30):
+        shift = 0.2 * seq + (20.0 if seq >= 20 else 0.0)  # slow drift, then a 20 px jump of T0 at frame 20
+        img, truth = _frame([np.array([shift, 0.0]), np.array([0.1 * seq, 0.0])], rng)
+        regions = tr.rois()
+        crops = [(x0, y0, img[y0 : y0 + h, x0 : x0 + w].copy()) for _, x0, y0, w, h in regions]
+        fo = tr.process(RoiFrame(crops, (H, W)) if seq else FullFrame(img), seq, 0)
+        statuses.append(fo.targets["T0"].status)
+        margins.append(tr.roi_margin_px("T0"))
+        areas.append(sum(w * h for tid, _, _, w, h in tr.rois() if tid == "T0"))
+        if fo.targets["T0"].status is TargetStatus.OK:
+            assert _err(fo.targets["T0"], truth[0]) < 0.05
+    assert margins[5] == 40  # settling after acquisition: the widest margin
+    assert margins[19] == 3  # the prediction holds: the narrowest
+    # two corner windows (each at most 2 (R + 2 + 3) + 2 px wide), not the box around the target
+    assert areas[19] <= 2 * (2 * (R + 2 + 3) + 2) ** 2 and areas[19] < areas[5] / 2
+    assert 20 < 40 + R  # the jump stays inside the window of the widest margin only ...
+    lost_after_jump = [s for s in statuses[20:] if s is not TargetStatus.OK]
+    assert margins[21] == 40  # ... and a jump (or a loss) widens it again
+    assert statuses[-1] is TargetStatus.OK and len(lost_after_jump) <= 1
 
 
 def test_acquires_without_configured_positions_from_the_whole_frame():

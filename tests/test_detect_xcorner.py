@@ -187,3 +187,12 @@ def test_acquire_finds_the_pair_left_first_and_rejects_an_empty_region():
     assert none is None and score == 0.0
     found = find_all_targets(img)
     assert len(found) == 1 and np.max(np.abs(found[0] - b.inner_corners_px())) < 0.03
+
+
+def test_warm_up_fits_its_exactly_known_corner():
+    """The warm-up a service runs before declaring itself ready really runs the fit kernels."""
+    from bridgecam.detect.xcorner import warm_up
+
+    fit = warm_up()
+    assert fit.converged[0]
+    np.testing.assert_allclose(fit.xy_px[0], [20.3, 19.6], atol=1e-3)

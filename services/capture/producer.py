@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -18,11 +18,20 @@ import numpy as np
 from numpy.typing import NDArray
 
 from bridgecam.capture.sources import BadFrame, Frame, open_source
-from bridgecam.schemas.messages import RoiCrop
+from bridgecam.schemas.messages import RoiCrop, RoiRequest
 from bridgecam.schemas.regions import Region, merge_regions
 from bridgecam.schemas.site import SiteConfig, SourceConfig, TargetConfig
 
-__all__ = ["CaptureSettings", "Captured", "Producer", "Region", "initial_regions", "merge_regions", "thumbnail_jpeg"]
+__all__ = [
+    "CaptureSettings",
+    "Captured",
+    "Producer",
+    "Region",
+    "initial_regions",
+    "merge_regions",
+    "requests_by_target",
+    "thumbnail_jpeg",
+]
 
 log = logging.getLogger(__name__)
 
@@ -152,11 +161,19 @@ class Producer:
         rng = np.random.default_rng([self._seed, 7919, i])
         if not self.roi:
             return Captured(i, t, image=scene.render(i, rng=rng))
-        crops = [
-            RoiCrop(f"r{k}", x0, y0, scene.render(i, region=(x0, y0, w, h), rng=rng))
-            for k, (x0, y0, w, h) in enumerate(regs or initial_regions(self.settings))
-        ]
+        boxes = regs or initial_regions(self.settings)
+        images = scene.render_regions(i, boxes, rng=rng)  # only what is sent is rendered
+        crops = [RoiCrop(f"r{k}", x0, y0, img) for k, ((x0, y0, _, _), img) in enumerate(zip(boxes, images))]
         return Captured(i, t, crops=crops)
+
+
+def requests_by_target(requests: Iterable[RoiRequest]) -> dict[str, list[Region]]:
+    """The regions of one request batch per target: a target named in it gets all its new regions (one per
+    corner window, or its search region), replacing the ones it had."""
+    out: dict[str, list[Region]] = {}
+    for r in requests:
+        out.setdefault(r.target_id, []).append((r.x0, r.y0, r.w, r.h))
+    return out
 
 
 def thumbnail_jpeg(

@@ -13,7 +13,7 @@ import logging
 import sys
 import time
 
-from bridgecam.capture.producer import CaptureSettings, Producer, Region, thumbnail_jpeg
+from bridgecam.capture.producer import CaptureSettings, Producer, Region, requests_by_target, thumbnail_jpeg
 from bridgecam.common.runtime import EXIT_ERROR, Message
 from bridgecam.common.svcargs import EXIT_CONFIG, add_service_arguments, load_site_or_exit, make_service
 from bridgecam.schemas import messages
@@ -51,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
     period_s = 1.0 / site.camera.fps
     source_id = args.source_id or site.camera.id
     shape_hw = producer.shape_hw
-    requested: dict[str, Region] = {}
+    requested: dict[str, list[Region]] = {}  # target id -> its regions (one per corner window, or a search region)
 
     with make_service("capture", site, args) as svc:
         frames_pub = svc.publisher("frames")
@@ -59,8 +59,7 @@ def run(args: argparse.Namespace) -> int:
         thumbs_pub = svc.publisher("thumbnails")
 
         def on_roi_requests(msg: Message) -> None:
-            for r in messages.roi_requests_from(msg.batch):
-                requested[r.target_id] = (r.x0, r.y0, r.w, r.h)
+            requested.update(requests_by_target(messages.roi_requests_from(msg.batch)))
 
         svc.subscribe("roi_requests", on_roi_requests)
         # readiness, not a deadline (DESIGN.md rule 14): detect's liveliness token, then its subscription
@@ -77,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
                 if delay > 0:
                     time.sleep(delay)
                 state["t_next"] = max(state["t_next"] + period_s, time.monotonic() - period_s)
-            cap = producer.next(list(requested.values()) if args.roi else None)
+            cap = producer.next([r for regs in list(requested.values()) for r in regs] if args.roi else None)
             if cap is None:
                 svc.event(
                     "source_finished",

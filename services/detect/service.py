@@ -8,11 +8,13 @@ from __future__ import annotations
 
 import argparse
 import logging
+import time
 
 from bridgecam.common.runtime import Message
 from bridgecam.common.svcargs import EXIT_CONFIG, add_service_arguments, load_site_or_exit, make_service
 from bridgecam.detect.frameview import FrameError, FullFrame, RoiFrame
 from bridgecam.detect.tracker import Tracker, TrackerSettings
+from bridgecam.detect.xcorner import warm_up
 from bridgecam.schemas import messages
 from bridgecam.schemas.codec import MessageError
 
@@ -30,6 +32,11 @@ def run(args: argparse.Namespace) -> int:
     tracker = Tracker(TrackerSettings.from_site(site))
     bridge, camera = site.bridge, site.camera.id
     shape_hw = (site.camera.height_px, site.camera.width_px)
+    # readiness means able to keep up: compile the fit kernels before the liveliness token says "ready", so that
+    # capture (which waits for that token) sends no frame while the compiler runs
+    t0 = time.monotonic()
+    warm_up()
+    log.info("fit kernels ready in %.1f s", time.monotonic() - t0)
     with make_service("detect", site, args) as svc:
         corners_pub = svc.publisher("corners")
         requests_pub = svc.publisher("roi_requests")

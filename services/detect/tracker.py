@@ -43,6 +43,9 @@ SIZE_TOLERANCE = 0.35  # a plate's corner spacing within +-35 % of the one expec
 MAX_LOCATED_SIGMA_PX = 1.0  # a fit with a larger uncertainty is not a located corner at all
 _VELOCITY_GAIN = 0.7  # weight of the newest velocity measurement (alpha-beta style smoothing)
 _NOISE_GAIN = 0.1  # weight of the newest frame in the running level-dependent noise estimate
+_PRED_ERR_GAIN = 0.2  # weight of the newest prediction error in its running estimate (ROI margin)
+ROI_MARGIN_PER_ERR = 6.0  # ROI margin per px of running prediction error (a 6-sigma-like allowance)
+ROI_SETTLE_FRAMES = 8  # frames after an acquisition or a jump that keep the widest ROI margin
 
 
 @dataclass
@@ -56,6 +59,8 @@ class _Track:
     ref_angle_rad: float | None = None
     fit: CornerFit | None = None  # last converged fit (warm start)
     search_region: tuple[int, int, int, int] | None = None  # region searched while lost / not acquired
+    pred_err_px: float = 0.0  # running estimate of the constant-velocity prediction's error, px
+    settled: int = 0  # frames tracked in a row since the last acquisition or jump
 
     @property
     def tracking(self) -> bool:
@@ -172,22 +177,35 @@ class Tracker:
     def rois(self) -> list[tuple[str, int, int, int, int]]:
         """Regions ``(target_id, x0, y0, w, h)`` wanted from capture for the next frame (clipped to the image).
 
-        A tracked target asks for its two corner-fit windows around the predicted corners plus ``roi_margin_px``
-        (a larger jump costs one frame: the target is LOST, then found again in its search region); a lost target
-        for its search region; a target never acquired and without a configured
-        position for the whole frame.
+        A tracked target asks for its two corner-fit windows around the predicted corners plus a margin (one
+        region per corner; capture merges overlapping ones). The margin adapts: the widest, ``roi_margin_px``,
+        for :data:`ROI_SETTLE_FRAMES` frames after an acquisition or a jump; then
+        ``ROI_MARGIN_PER_ERR`` times the running prediction error, at least ``roi_min_margin_px``. A lost
+        target asks for its search region; a target never acquired and without a configured position for the
+        whole frame.
         """
         out: list[tuple[str, int, int, int, int]] = []
         for tr in self._tracks.values():
             if tr.tracking and tr.corners is not None and tr.ref_spacing_px is not None:
                 pred = tr.corners + tr.velocity
-                m = self._half_window(tr.ref_spacing_px) + 2 + self.detect.roi_margin_px
-                region = _bbox_region(pred, m, m, self.shape_hw)
-            else:
-                region = self._search_region(tr)
+                m = self._half_window(tr.ref_spacing_px) + 2 + self.roi_margin_px(tr.cfg.id)
+                for c in range(2):
+                    region = _bbox_region(pred[c : c + 1], m, m, self.shape_hw)
+                    if region[2] > 0 and region[3] > 0:
+                        out.append((tr.cfg.id, *region))
+                continue
+            region = self._search_region(tr)
             if region[2] > 0 and region[3] > 0:
                 out.append((tr.cfg.id, *region))
         return out
+
+    def roi_margin_px(self, target_id: str) -> int:
+        """The ROI margin (px) beyond the fit windows that target ``target_id`` asks for now (see :meth:`rois`)."""
+        tr = self._tracks[target_id]
+        wide, narrow = self.detect.roi_margin_px, min(self.detect.roi_min_margin_px, self.detect.roi_margin_px)
+        if tr.settled < ROI_SETTLE_FRAMES:
+            return int(wide)
+        return int(min(wide, max(narrow, math.ceil(ROI_MARGIN_PER_ERR * tr.pred_err_px))))
 
     def state(self) -> dict[str, str]:
         """Current status name of every target."""
@@ -620,10 +638,17 @@ class Tracker:
             # also after a jump search: a step then decays out of the velocity within a few frames, while fast
             # steady motion is picked up (and a target heading out of the image is seen to leave it)
             dseq = max(1, seq - tr.last_seq)
+            err = float(np.max(np.hypot(*(xy - (tr.corners + tr.velocity * dseq)).T)))
+            if jumped:
+                tr.settled, tr.pred_err_px = 0, err
+            else:
+                tr.settled += 1
+                tr.pred_err_px = max(err, _PRED_ERR_GAIN * err + (1.0 - _PRED_ERR_GAIN) * tr.pred_err_px)
             meas = (xy - tr.corners) / dseq
             tr.velocity = _VELOCITY_GAIN * meas + (1.0 - _VELOCITY_GAIN) * tr.velocity
         else:
             tr.velocity = np.zeros((2, 2))
+            tr.settled, tr.pred_err_px = 0, 0.0
         tr.corners = xy
         tr.last_seq = seq
         tr.fit = f

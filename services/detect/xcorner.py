@@ -1129,3 +1129,18 @@ def _model_jacobian(p: F64, ox: int, oy: int, size: int) -> F64:
         ],
         axis=1,
     )
+
+
+# ---------------------------------------------------------------------------------------------------- warm-up
+def warm_up() -> CornerFit:
+    """Compile (or load from numba's cache) the fitting kernels by fitting one exactly known corner.
+
+    The first fit of a process otherwise pays the compilation: about a minute on an idle core, several under
+    load. A service calls this before it declares itself ready, so no frame waits on the compiler. Returns the
+    fit (its corner is at (20.3, 19.6) px, for a check that the kernels run and converge).
+    """
+    y, x = np.mgrid[0:41, 0:41].astype(np.float64)
+    erf = np.vectorize(math.erf)
+    k = 1.0 / (_SQRT2 * 1.2)
+    image = 120.0 + 80.0 * erf((y - 19.6) * k) * erf((x - 20.3) * k)
+    return fit_xcorners(image, np.array([[20.0, 20.0]]), 12)
