@@ -12,6 +12,7 @@ Layout (DESIGN.md "Shape"; one key space per bridge and camera)::
     bridgecam/<bridge>/<camera>/health/<service>    health records of each service
     bridgecam/<bridge>/<camera>/thumbnails          ~1 Hz JPEG thumbnails  (capture -> view)
     bridgecam/<bridge>/<camera>/history             store's history queryable
+    bridgecam/<bridge>/<camera>/roi_fetch           capture's queryable: more pixels of a frame it still holds
     bridgecam/<bridge>/<camera>/@live/<service>/<instance>   liveliness tokens (DESIGN.md rule 9)
 
 Ids (bridge, camera, service, instance) must be single key chunks and Parquet partition values: they are
@@ -39,6 +40,7 @@ STREAMS = (
     "health",
     "thumbnails",
     "history",
+    "roi_fetch",
 )
 """Stream names: the key chunk after ``<bridge>/<camera>``."""
 
@@ -128,6 +130,11 @@ class Keys:
     @property
     def thumbnails(self) -> str:
         return f"{self.base}/thumbnails"
+
+    @property
+    def roi_fetch(self) -> str:
+        """Capture's queryable for more pixels of a frame it still holds (a jump outside the sent regions)."""
+        return f"{self.base}/roi_fetch"
 
     @property
     def query(self) -> str:

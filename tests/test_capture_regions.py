@@ -46,3 +46,26 @@ def test_point_aperture_pixels_are_the_blurred_scene_at_pixel_centres():
     np.testing.assert_array_equal(crop, np.clip(np.rint(value.reshape(h, w)), 0, 255).astype(np.uint8))
     area = get_scenario("bridge-model", n_frames=2, read_noise_dn=0.0, shot_noise_gain=0.0)
     assert not np.array_equal(area.render_regions(0, [(x0, y0, w, h)])[0], crop)  # the pixel model differs
+
+
+def test_capture_holds_its_last_frames_for_detect_to_fetch_more_of():
+    from bridgecam.capture.producer import Producer
+    from bridgecam.schemas.site import parse_site
+    from bridgecam.sim.scenarios import scene_site_config
+
+    scene = get_scenario("bridge-model-point", n_frames=10)
+    data = scene_site_config(scene, bridge="b").model_dump(mode="json", exclude_none=True)
+    data["source"] = {"kind": "synthetic", "scenario": "bridge-model-point"}
+    prod = Producer(parse_site(data), n_frames=10, roi=True, hold_frames=2)
+    c = prod.scene.truth(2).corners_xy_px["T1"][0]
+    region = (int(c[0]) - 30, int(c[1]) - 30, 61, 61)
+    for _ in range(3):
+        assert prod.next([region]) is not None
+    assert prod.fetch(0, [region]) is None  # no longer held
+    (crop,) = prod.fetch(2, [(region[0] - 100, region[1], 300, 61)])
+    assert (crop.x0, crop.y0, crop.pixels.shape) == (region[0] - 100, region[1], (61, 300))
+    # the same scene pixels: only the noise differs (sigma ~2 DN) from a render of that region
+    ref = prod.scene.render_regions(2, [(crop.x0, crop.y0, 300, 61)])[0].astype(float)
+    assert np.abs(crop.pixels.astype(float) - ref).mean() < 3.0 and np.ptp(crop.pixels) > 100
+    edge = prod.fetch(2, [(-20, -20, 50, 40)])  # clipped to the frame
+    assert edge is not None and (edge[0].x0, edge[0].y0, edge[0].pixels.shape) == (0, 0, (20, 30))

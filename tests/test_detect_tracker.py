@@ -141,6 +141,45 @@ def test_roi_margin_narrows_while_the_prediction_holds_and_widens_after_a_jump()
     assert statuses[-1] is TargetStatus.OK and len(lost_after_jump) <= 1
 
 
+def test_a_50_px_shock_costs_no_frame_when_capture_still_holds_it():
+    """Tight regions, then a 50 px jump: detect fetches the jump-search region of the same frame and measures it."""
+    rng = np.random.default_rng(7)
+    tr = Tracker(_site(roi_margin_px=40, roi_min_margin_px=3))
+    fetched = []
+    for seq in range(26):
+        shift = 0.1 * seq + (50.0 if seq >= 20 else 0.0)
+        img, truth = _frame([np.array([shift, 0.0]), np.array([0.0, 0.1 * seq])], rng)
+        crops = [(x0, y0, img[y0 : y0 + h, x0 : x0 + w].copy()) for _, x0, y0, w, h in tr.rois()]
+
+        def fetch(region, img=img):  # what capture answers from the frame it holds
+            x0, y0, w, h = region
+            fetched.append(region)
+            return [(x0, y0, img[y0 : y0 + h, x0 : x0 + w].copy())]
+
+        view = RoiFrame(crops, (H, W), fetch=fetch) if seq else FullFrame(img)
+        fo = tr.process(view, seq, 0)
+        for k in range(2):
+            assert fo.targets[f"T{k}"].status is TargetStatus.OK, (seq, k)
+            assert _err(fo.targets[f"T{k}"], truth[k]) < 0.05
+        if seq == 19:
+            assert tr.roi_margin_px("T0") == 3 and not fetched  # steady: tight windows, nothing fetched
+    assert fetched  # the jump was measured from fetched pixels ...
+    assert tr.roi_margin_px("T0") == 40  # ... and the margin widened again
+
+
+def test_without_the_frame_held_a_shock_costs_one_frame_only():
+    rng = np.random.default_rng(8)
+    tr = Tracker(_site(roi_margin_px=40, roi_min_margin_px=3))
+    statuses = []
+    for seq in range(26):
+        shift = 0.1 * seq + (50.0 if seq >= 20 else 0.0)
+        img, _ = _frame([np.array([shift, 0.0]), np.zeros(2)], rng)
+        crops = [(x0, y0, img[y0 : y0 + h, x0 : x0 + w].copy()) for _, x0, y0, w, h in tr.rois()]
+        view = RoiFrame(crops, (H, W), fetch=lambda region: None) if seq else FullFrame(img)
+        statuses.append(tr.process(view, seq, 0).targets["T0"].status)
+    assert statuses[20] is TargetStatus.LOST and all(s is TargetStatus.OK for s in statuses[21:])
+
+
 def test_acquires_without_configured_positions_from_the_whole_frame():
     rng = np.random.default_rng(4)
     tr = Tracker(_site(hints=False))

@@ -94,4 +94,4 @@ def test_parse_key_inverts_the_builders() -> None:
 
 def test_every_published_stream_names_a_registered_schema() -> None:
     assert set(keys.STREAM_SCHEMA.values()) == set(SCHEMAS)
-    assert set(keys.STREAM_SCHEMA) == set(keys.STREAMS) - {"history"}
+    assert set(keys.STREAM_SCHEMA) == set(keys.STREAMS) - {"history", "roi_fetch"}  # the two queryables

@@ -8,7 +8,9 @@ are sent (or the whole frame when a target has no configured position).
 from __future__ import annotations
 
 import logging
+import threading
 import time
+from collections import OrderedDict
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -88,7 +90,12 @@ class Producer:
     """Frames of the site's source, as full images or as crops of requested regions."""
 
     def __init__(
-        self, settings: CaptureSettings | SiteConfig, n_frames: int | None = None, roi: bool = False, seed: int = 0
+        self,
+        settings: CaptureSettings | SiteConfig,
+        n_frames: int | None = None,
+        roi: bool = False,
+        seed: int = 0,
+        hold_frames: int = 16,
     ) -> None:
         if isinstance(settings, SiteConfig):
             settings = CaptureSettings.from_site(settings)
@@ -99,6 +106,11 @@ class Producer:
         self.bad = 0
         self._scene: Any = None
         self._it: Iterator[Frame | BadFrame] | None = None
+        # ROI mode: the last frames stay available for more pixels (fetch); for a real source the images,
+        # for a synthetic one only their index (a fetched region is rendered on demand)
+        self._held: OrderedDict[int, NDArray[Any] | None] = OrderedDict()
+        self._hold = max(0, int(hold_frames)) if roi else 0
+        self._lock = threading.Lock()
         src = settings.source
         if n_frames is None and src.duration_s is not None:
             n_frames = int(round(src.duration_s * settings.fps))
@@ -144,6 +156,7 @@ class Producer:
         self.frames += 1
         if not self.roi:
             return Captured(item.seq, item.t_capture_ns, image=item.image)
+        self._keep(item.seq, item.image)
         crops = [
             RoiCrop(f"r{k}", x0, y0, np.ascontiguousarray(item.image[y0 : y0 + h, x0 : x0 + w]))
             for k, (x0, y0, w, h) in enumerate(regs or initial_regions(self.settings))
@@ -161,10 +174,45 @@ class Producer:
         rng = np.random.default_rng([self._seed, 7919, i])
         if not self.roi:
             return Captured(i, t, image=scene.render(i, rng=rng))
+        self._keep(i, None)
         boxes = regs or initial_regions(self.settings)
         images = scene.render_regions(i, boxes, rng=rng)  # only what is sent is rendered
         crops = [RoiCrop(f"r{k}", x0, y0, img) for k, ((x0, y0, _, _), img) in enumerate(zip(boxes, images))]
         return Captured(i, t, crops=crops)
+
+    def _keep(self, seq: int, image: NDArray[Any] | None) -> None:
+        if self._hold == 0:
+            return
+        with self._lock:
+            self._held[seq] = image
+            while len(self._held) > self._hold:
+                self._held.popitem(last=False)
+
+    def fetch(self, seq: int, regions: Sequence[Region]) -> list[RoiCrop] | None:
+        """More regions of frame ``seq`` if it is still held (the last ``hold_frames`` frames), else None.
+
+        Detect asks for them when a target jumped out of the regions it had asked for: the frame then costs a
+        round trip, not a measurement. Safe to call from another thread than :meth:`next`.
+        """
+        with self._lock:
+            if seq not in self._held:
+                return None
+            image = self._held[seq]
+        boxes = [clipped for r in regions if (clipped := _clip(r, self.shape_hw)) is not None]
+        if self._scene is not None:
+            rng = np.random.default_rng([self._seed, 7919, seq, 1])  # the fetched pixels' own noise
+            images = self._scene.render_regions(seq, boxes, rng=rng) if boxes else []
+        else:
+            assert image is not None
+            images = [np.ascontiguousarray(image[y0 : y0 + h, x0 : x0 + w]) for x0, y0, w, h in boxes]
+        return [RoiCrop(f"f{k}", b[0], b[1], img) for k, (b, img) in enumerate(zip(boxes, images))]
+
+
+def _clip(region: Region, shape_hw: tuple[int, int]) -> Region | None:
+    x0, y0, w, h = (int(v) for v in region)
+    x1, y1 = min(shape_hw[1], x0 + w), min(shape_hw[0], y0 + h)
+    x0, y0 = max(0, x0), max(0, y0)
+    return (x0, y0, x1 - x0, y1 - y0) if x1 > x0 and y1 > y0 else None
 
 
 def requests_by_target(requests: Iterable[RoiRequest]) -> dict[str, list[Region]]:

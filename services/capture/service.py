@@ -11,12 +11,16 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+import threading
 import time
 
+import zenoh
+
 from bridgecam.capture.producer import CaptureSettings, Producer, Region, requests_by_target, thumbnail_jpeg
-from bridgecam.common.runtime import EXIT_ERROR, Message
+from bridgecam.common.runtime import EXIT_ERROR, Message, Service, zenoh_encoding
 from bridgecam.common.svcargs import EXIT_CONFIG, add_service_arguments, load_site_or_exit, make_service
 from bridgecam.schemas import messages
+from bridgecam.schemas.codec import MessageError, decode, encode
 from bridgecam.schemas.messages import RoiCrop
 
 log = logging.getLogger("bridgecam.capture")
@@ -35,6 +39,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         help="wait at most this long for a detect service to appear (default: as long as it takes)",
     )
+    p.add_argument(
+        "--hold-frames",
+        type=int,
+        default=16,
+        help="ROI mode: the last frames kept for detect to fetch more of (a target that jumped); 0: none",
+    )
     p.add_argument("--source-id", default=None, help="source id stamped on frames (default the camera id)")
 
 
@@ -43,7 +53,9 @@ def run(args: argparse.Namespace) -> int:
     if site is None:
         return EXIT_CONFIG
     try:
-        producer = Producer(CaptureSettings.from_site(site), n_frames=args.frames, roi=args.roi)
+        producer = Producer(
+            CaptureSettings.from_site(site), n_frames=args.frames, roi=args.roi, hold_frames=args.hold_frames
+        )
     except Exception as exc:  # SourceError, unknown scenario: a clear message, no traceback
         print(f"error: cannot open the source: {exc}", file=sys.stderr, flush=True)
         return EXIT_CONFIG
@@ -62,6 +74,8 @@ def run(args: argparse.Namespace) -> int:
             requested.update(requests_by_target(messages.roi_requests_from(msg.batch)))
 
         svc.subscribe("roi_requests", on_roi_requests)
+        if args.roi and args.hold_frames > 0:
+            _serve_fetch(svc, producer, source_id, shape_hw)
         # readiness, not a deadline (DESIGN.md rule 14): detect's liveliness token, then its subscription
         if svc.wait_for_service("detect", args.wait_detect_s):
             (rois_pub if args.roi else frames_pub).wait_matching(timeout_s=args.wait_detect_s)
@@ -111,3 +125,42 @@ def run(args: argparse.Namespace) -> int:
         except Exception:
             log.exception("capture failed")
             return EXIT_ERROR
+
+
+def _serve_fetch(svc: Service, producer: Producer, source_id: str, shape_hw: tuple[int, int]) -> None:
+    """Capture's ``roi_fetch`` queryable, answered on its own thread: the query's payload is a ``roi_request``
+    batch for one held frame; the reply its ``roi_frame``, or an error once the frame is no longer held."""
+    q = svc.session.declare_queryable(svc.keys.roi_fetch, zenoh.handlers.FifoChannel(8))
+
+    def serve() -> None:
+        while True:
+            try:
+                query = q.recv()
+            except Exception:
+                return
+            try:
+                if query.payload is None:
+                    raise MessageError("bad_content", "roi_fetch needs a roi_request batch as payload")
+                reqs = messages.roi_requests_from(decode(query.payload.to_bytes(), expected="roi_request").batch)
+                seqs = {r.seq_from for r in reqs}
+                if len(seqs) != 1:
+                    raise MessageError("bad_content", f"roi_fetch asks for one frame, got {sorted(seqs)}")
+                seq = seqs.pop()
+                crops = producer.fetch(seq, [(r.x0, r.y0, r.w, r.h) for r in reqs])
+                if crops is None:
+                    query.reply_err(f"frame {seq} is no longer held")
+                    continue
+                t_ns = 0  # the fetch answers pixels; the frame's time came with its regions
+                batch = messages.roi_batch(crops, seq, t_ns, source_id, shape_hw[1], shape_hw[0])
+                query.reply(svc.keys.roi_fetch, encode(batch), encoding=zenoh_encoding("roi_frame"))
+                log.debug("roi_fetch: %d regions of frame %d", len(crops), seq)
+            except Exception as exc:
+                log.warning("roi_fetch %s refused: %s", query.selector, exc)
+                try:
+                    query.reply_err(f"{type(exc).__name__}: {exc}")
+                except Exception:
+                    pass
+            finally:
+                query.drop()
+
+    threading.Thread(target=serve, name="roi_fetch", daemon=True).start()

@@ -117,6 +117,7 @@ def access_control(inv: Inventory) -> dict[str, Any]:
         adv = [f"{base}/{s}/@adv/**" for s in PIER_ADVANCED]
         live = [f"{base}/@live/**"]
         ids = [f"pier-{b}-put", f"pier-{b}-receive", f"pier-{b}-declare", f"pier-{b}-adv", f"pier-{b}-live"]
+        ids.append(f"pier-{b}-fetch")
         rules += [
             _rule(ids[0], ["ingress"], ["put", "delete"], [f"{base}/{s}" for s in PIER_PUTS]),
             _rule(ids[1], ["egress"], ["put"], [f"{base}/{s}" for s in PIER_RECEIVES]),
@@ -130,7 +131,11 @@ def access_control(inv: Inventory) -> dict[str, Any]:
                 adv,
             ),
             _rule(ids[4], ["ingress", "egress"], list(LIVE), live),
+            # capture's queryable for more pixels of a held frame: declared and answered by the pier only
+            _rule(ids[5], ["ingress"], ["declare_queryable", "reply"], [f"{base}/roi_fetch"]),
+            _rule(f"pier-{b}-fetch-in", ["egress"], ["query"], [f"{base}/roi_fetch"]),
         ]
+        ids.append(f"pier-{b}-fetch-in")
         subjects.append({"id": f"pier-{b}", "cert_common_names": inv.pier_cns[b]})
         policies.append({"id": f"pier-{b}", "rules": ids, "subjects": [f"pier-{b}"]})
     everything = [

@@ -6,6 +6,7 @@ tracker runs the same code on full frames (same host) and on region-of-interest 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Protocol, runtime_checkable
 
 import cv2
@@ -82,15 +83,36 @@ class FullFrame:
         return cut_region(self.image, (x0, y0, w, h))
 
 
+Fetch = Callable[[tuple[int, int, int, int]], "list[tuple[int, int, object]] | None"]
+"""More crops ``[(x0, y0, array), ...]`` of the same frame for a region, or None (the frame is gone)."""
+
+
 class RoiFrame:
     """The crops capture sends in region-of-interest mode: ``[(x0, y0, array), ...]`` in full-image px.
 
-    ``get`` answers from the one crop that holds the largest part of the requested region.
+    ``get`` answers from the one crop that holds the largest part of the requested region. With ``fetch``, a
+    region that no crop holds whole is asked for (a target that jumped out of its regions: the frame costs a
+    round trip to capture, not the measurement), at most ``max_fetches`` times per frame and
+    ``max_fetch_px`` pixels each.
     """
 
-    def __init__(self, crops: list[tuple[int, int, object]], shape_hw: tuple[int, int]) -> None:
+    def __init__(
+        self,
+        crops: list[tuple[int, int, object]],
+        shape_hw: tuple[int, int],
+        fetch: Fetch | None = None,
+        max_fetches: int = 4,
+        max_fetch_px: int = 2_000_000,
+    ) -> None:
         self._shape = (int(shape_hw[0]), int(shape_hw[1]))
         self.crops: list[tuple[int, int, Image]] = []
+        self._fetch = fetch
+        self._fetches_left = int(max_fetches)
+        self._max_fetch_px = int(max_fetch_px)
+        self.fetched = 0  # crops obtained through ``fetch``
+        self._add(crops)
+
+    def _add(self, crops: list[tuple[int, int, object]]) -> None:
         for k, (x0, y0, arr) in enumerate(crops):
             a = as_gray(arr, f"crop {k}")
             if x0 < 0 or y0 < 0 or x0 + a.shape[1] > self._shape[1] or y0 + a.shape[0] > self._shape[0]:
@@ -105,6 +127,27 @@ class RoiFrame:
         return self._shape
 
     def get(self, x0: int, y0: int, w: int, h: int) -> tuple[Image, tuple[int, int]] | None:
+        got = self._best(x0, y0, w, h)
+        if self._fetch is None or self._fetches_left <= 0:
+            return got
+        whole = clip_region((x0, y0, w, h), self._shape)
+        if whole is None:
+            return got
+        xa, ya, xb, yb = whole
+        if got is not None and got[0].shape[0] * got[0].shape[1] >= (xb - xa) * (yb - ya):
+            return got
+        if (xb - xa) * (yb - ya) > self._max_fetch_px:
+            return got
+        self._fetches_left -= 1
+        more = self._fetch((xa, ya, xb - xa, yb - ya))
+        if not more:
+            self._fetches_left = 0  # the frame is no longer held (or capture is away): stop asking
+            return got
+        self._add(more)
+        self.fetched += len(more)
+        return self._best(x0, y0, w, h)
+
+    def _best(self, x0: int, y0: int, w: int, h: int) -> tuple[Image, tuple[int, int]] | None:
         best: tuple[int, tuple[int, int, int, int, int]] | None = None
         for k, (cx, cy, a) in enumerate(self.crops):
             c = clip_region((x0 - cx, y0 - cy, w, h), (a.shape[0], a.shape[1]))

@@ -10,19 +10,27 @@ import argparse
 import logging
 import time
 
+import zenoh
+
 from bridgecam.common.runtime import Message
 from bridgecam.common.svcargs import EXIT_CONFIG, add_service_arguments, load_site_or_exit, make_service
 from bridgecam.detect.frameview import FrameError, FullFrame, RoiFrame
 from bridgecam.detect.tracker import Tracker, TrackerSettings
 from bridgecam.detect.xcorner import warm_up
 from bridgecam.schemas import messages
-from bridgecam.schemas.codec import MessageError
+from bridgecam.schemas.codec import MessageError, decode, encode
 
 log = logging.getLogger("bridgecam.detect")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_service_arguments(p)
+    p.add_argument(
+        "--fetch-timeout-s",
+        type=float,
+        default=2.0,
+        help="ROI mode: how long to wait for capture to answer a fetch of more pixels of a frame (0: never fetch)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -67,6 +75,23 @@ def run(args: argparse.Namespace) -> int:
                 raise MessageError("bad_content", f"frame {info.seq}: {exc}") from None
             handle(view, info.seq, info.t_capture_ns)
 
+        def fetch(seq: int, region: tuple[int, int, int, int]) -> list[tuple[int, int, object]] | None:
+            """More pixels of frame ``seq`` from capture's ``roi_fetch`` queryable (None: not held, no answer)."""
+            payload = encode(messages.roi_request_batch([messages.RoiRequest(seq, "fetch", *region)]))
+            try:
+                for reply in svc.session.get(svc.keys.roi_fetch, payload=payload, timeout=args.fetch_timeout_s):
+                    if reply.ok is None:
+                        log.info("frame %d: capture cannot fetch %s: %s", seq, region, reply.err.payload.to_string())
+                        return None
+                    rf = messages.roi_frame_from_batch(decode(reply.ok.payload.to_bytes(), "roi_frame").batch)
+                    if rf.seq != seq:
+                        return None
+                    log.info("frame %d: fetched %s from capture (a target left its regions)", seq, region)
+                    return [(c.x0, c.y0, c.pixels) for c in rf.crops]
+            except (MessageError, zenoh.ZError) as exc:
+                log.warning("frame %d: roi_fetch failed: %s", seq, exc)
+            return None
+
         def on_rois(msg: Message) -> None:
             rf = messages.roi_frame_from_batch(msg.batch)
             if (rf.frame_height, rf.frame_width) != shape_hw:
@@ -76,7 +101,11 @@ def run(args: argparse.Namespace) -> int:
                     f"{shape_hw[1]}x{shape_hw[0]}",
                 )
             try:
-                view = RoiFrame([(c.x0, c.y0, c.pixels) for c in rf.crops], shape_hw)
+                view = RoiFrame(
+                    [(c.x0, c.y0, c.pixels) for c in rf.crops],
+                    shape_hw,
+                    fetch=(lambda region: fetch(rf.seq, region)) if args.fetch_timeout_s > 0 else None,
+                )
             except FrameError as exc:  # a crop outside the frame
                 raise MessageError("bad_content", f"ROI frame {rf.seq}: {exc}") from None
             handle(view, rf.seq, rf.t_capture_ns)
