@@ -28,10 +28,10 @@ class PipelineCounts:
 class MeasurementPipeline:
     """Tracker + Compensator for one site."""
 
-    def __init__(self, site: SiteConfig) -> None:
+    def __init__(self, site: SiteConfig, compensator: Compensator | None = None) -> None:
         self.site = site
         self.tracker = Tracker(site)
-        self.compensator = Compensator(site)
+        self.compensator = compensator if compensator is not None else Compensator(site)
         self.counts = PipelineCounts()
 
     def step(self, view: FrameView, seq: int, t_capture_ns: int) -> tuple[FrameObservations, FrameResult]:

@@ -7,6 +7,12 @@ Runs the same cores as the live services (:class:`bridgecam.app.pipeline.Measure
 Unreadable frames and frames of the wrong size or pixel type (anything but 8/16-bit integer or float mono/BGR)
 are counted, logged and recorded as events; they never stop the run. 16-bit and float frames are measured, with
 the contrast thresholds scaled to their full scale.
+
+Datum (DESIGN.md rule 15): ``--datum FILE`` starts from the datums of FILE (a compensate state file, or one
+written by ``--save-datum``), loaded by the same code as the live service
+(:func:`bridgecam.compensate.datumstate.start_compensator`), so recordings of different days share one zero; a
+file that cannot be used, or whose datum does not match the site's unit, is an error (exit 2), never a silent new
+zero. ``--save-datum FILE`` writes the datums in use at the end (those loaded or the ones this run set).
 """
 
 from __future__ import annotations
@@ -25,6 +31,9 @@ import pyarrow.parquet as pq
 from bridgecam.app.pipeline import MeasurementPipeline
 from bridgecam.capture.sources import IMAGE_SUFFIXES, BadFrame, Frame, SourceError, folder_frames, video_frames
 from bridgecam.common.progress import Progress
+from bridgecam.compensate.compensator import CompensatorSettings
+from bridgecam.compensate.datum import DatumError, write_state
+from bridgecam.compensate.datumstate import start_compensator
 from bridgecam.detect.frameview import FrameError, FullFrame
 from bridgecam.schemas import messages
 from bridgecam.schemas.site import SiteConfig, SiteConfigError, load_site
@@ -76,6 +85,7 @@ class ProcessSummary:
     event_rows: int
     seconds: float
     lost: dict[str, int]
+    datum_units: list[str]
 
 
 def frames_from(source: str, fps: float) -> Iterator[Frame | BadFrame]:
@@ -98,11 +108,29 @@ def process(
     source: str,
     out: Path,
     max_frames: int | None = None,
+    datum: Path | None = None,
+    save_datum: Path | None = None,
 ) -> ProcessSummary:
-    """Detect and compensate every frame of ``source``; write Parquet to ``out``."""
-    out.mkdir(parents=True, exist_ok=True)
+    """Detect and compensate every frame of ``source``; write Parquet to ``out``.
+
+    ``datum``: start from the datums of this state file (raises :class:`DatumError` when it is missing or any of
+    its datums cannot be used for the site); ``save_datum``: write the datums in use there at the end.
+    """
     bridge, camera = site.bridge, site.camera.id
-    pipe = MeasurementPipeline(site)
+    start_events: list[tuple[str, str, str]] = []
+    if datum is not None:
+        if not Path(datum).is_file():
+            raise DatumError(f"datum file {datum} does not exist")
+        comp, plan, start_events = start_compensator(CompensatorSettings.from_site(site), datum)
+        assert plan is not None
+        if plan.invalid:
+            raise DatumError("; ".join(sorted(set(plan.invalid.values()))))
+        for unit_id in plan.missing:
+            log.warning("datum file %s has no datum for unit %s: this run sets a new one", datum, unit_id)
+    else:
+        comp, _, _ = start_compensator(CompensatorSettings.from_site(site), None)
+    out.mkdir(parents=True, exist_ok=True)
+    pipe = MeasurementPipeline(site, compensator=comp)
     writers = {
         name: _TableWriter(out / f"{name}.parquet", messages.SCHEMAS[name])
         for name in ("displacements", "corners", "motion", "events")
@@ -125,6 +153,8 @@ def process(
             )
         )
 
+    if start_events:
+        writers["events"].add(messages.events_table(start_events, bridge, camera, service="process"))
     bar = Progress(max_frames or count_frames(source), "process", unit="frame", logger=log)
     for item in frames_from(source, site.camera.fps):
         if max_frames is not None and n + n_bad >= max_frames:
@@ -153,6 +183,12 @@ def process(
     bar.close()
     for w in writers.values():
         w.close()
+    if save_datum is not None:
+        if comp.datums:
+            write_state(save_datum, comp.datums)
+            log.info("datums of unit(s) %s written to %s", sorted(comp.datums), save_datum)
+        else:
+            log.warning("no datum was set (no frame with every target of a unit OK): %s not written", save_datum)
     summary = ProcessSummary(
         frames=n,
         bad_frames=n_bad,
@@ -161,6 +197,7 @@ def process(
         event_rows=writers["events"].rows,
         seconds=time.monotonic() - t0,
         lost=dict(pipe.counts.lost),
+        datum_units=sorted(comp.datums),
     )
     return summary
 
@@ -170,6 +207,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--source", required=True, help="image folder (frames in name order) or video file")
     p.add_argument("--out", required=True, type=Path, help="output folder for the Parquet files")
     p.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
+    p.add_argument(
+        "--datum", type=Path, default=None, metavar="FILE", help="start from the datums of FILE (no new reference)"
+    )
+    p.add_argument(
+        "--save-datum", type=Path, default=None, metavar="FILE", help="write the datums in use to FILE at the end"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -179,8 +222,10 @@ def run(args: argparse.Namespace) -> int:
         print(exc, file=sys.stderr)
         return 2
     try:
-        s = process(site, args.source, args.out, max_frames=args.max_frames)
-    except SourceError as exc:
+        s = process(
+            site, args.source, args.out, max_frames=args.max_frames, datum=args.datum, save_datum=args.save_datum
+        )
+    except (SourceError, DatumError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(

@@ -43,6 +43,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sink", default="rrd:data/bridgecam.rrd", help="view sink (see bridgecam view --help)")
     p.add_argument("--root", default="data/store", help="store root (local path or s3://bucket/prefix)")
     p.add_argument("--s3-endpoint", default=None)
+    p.add_argument(
+        "--state-dir",
+        default=None,
+        help="compensate's datum folder (default beside a local --root: <root>/../compensate, else data/compensate)",
+    )
     p.add_argument("--frames", type=int, default=None, help="capture stops after this many frames")
     p.add_argument("--pace", choices=["realtime", "fast"], default=None)
     p.add_argument("--no-view", action="store_true", help="do not start the view service")
@@ -52,6 +57,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="stop everything once the source is finished and the pipeline has drained",
     )
+
+
+def compensate_state_dir(args: argparse.Namespace) -> str:
+    """compensate's datum folder: ``--state-dir``, else beside a local store root (``<root>/../compensate``),
+    else ``data/compensate``."""
+    given = getattr(args, "state_dir", None)
+    if given:
+        return str(given)
+    root = str(getattr(args, "root", "") or "")
+    return str(Path(root).parent / "compensate") if root and "://" not in root else "data/compensate"
 
 
 def service_specs(
@@ -67,7 +82,7 @@ def service_specs(
     per = {
         "store": ["--root", args.root] + (["--s3-endpoint", args.s3_endpoint] if args.s3_endpoint else []),
         "view": ["--sink", args.sink],
-        "compensate": [],
+        "compensate": ["--state-dir", compensate_state_dir(args)],
         "detect": [],
         "capture": (["--roi"] if args.roi else [])
         + (["--frames", str(args.frames)] if args.frames else [])

@@ -76,7 +76,8 @@ class _Procs:
             "router": ["router", "--listen", self.endpoint],
             "store": ["store", str(self.site), "--connect", self.endpoint, "--root", str(self.work / "store"),
                       "--journal", str(self.work / "journal"), "--commit-s", "2"],
-            "compensate": ["compensate", str(self.site), "--connect", self.endpoint],
+            "compensate": ["compensate", str(self.site), "--connect", self.endpoint,
+                           "--state-dir", str(self.work / "compensate")],
         }[name]  # fmt: skip
         with open(self.work / "logs" / f"{name}.log", "ab") as f:
             self.procs[name] = spawn([*cli, *args], stdout=f, stderr=subprocess.STDOUT)

@@ -82,7 +82,8 @@ def run_once(site, frames, site_path: Path, paced_fps: float | None) -> dict[str
     time.sleep(0.5)
     store_root = Path(tempfile.mkdtemp(prefix="bridgecam-bench-store-"))
     extra = {
-        "store": ["--root", str(store_root / "store"), "--journal", str(store_root / "journal"), "--commit-s", "1"]
+        "store": ["--root", str(store_root / "store"), "--journal", str(store_root / "journal"), "--commit-s", "1"],
+        "compensate": ["--state-dir", str(store_root / "compensate")],
     }
     names = ("store", "compensate", "detect")
     for name in names:

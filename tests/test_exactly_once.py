@@ -61,7 +61,8 @@ def test_sigkill_of_compensate_past_the_cache_stores_every_record_exactly_once(
     root = tmp_path / "store"
     conn = ["--connect", router.endpoint]
     store = _start("store", str(site_path), *conn, "--root", str(root), "--commit-s", "1", logs=logs)
-    comp = _start("compensate", str(site_path), *conn, logs=logs)
+    state = ["--state-dir", str(tmp_path / "compensate")]
+    comp = _start("compensate", str(site_path), *conn, *state, logs=logs)
     corners_w = world_corners(SLIDE)
     R, t = pose()
     rng = np.random.default_rng(3)
@@ -77,7 +78,7 @@ def test_sigkill_of_compensate_past_the_cache_stores_every_record_exactly_once(
                 if seq == KILL_AT:
                     os.kill(comp.pid, signal.SIGKILL)  # a crash while records are in flight
                     comp.wait()
-                    comp = _start("compensate", str(site_path), *conn, logs=logs)
+                    comp = _start("compensate", str(site_path), *conn, *state, logs=logs)
                 if KILL_AT < seq < KILL_AT + 50:
                     time.sleep(0.005)  # 50 frames published while compensate is down or starting
                 if seq == KILL_AT + 50:

@@ -143,7 +143,7 @@ def test_pier_and_central_routers_linked_carry_regions_of_interest_to_the_centra
         # no waiting here: every client waits for its router with zenoh's own retry (DESIGN.md rule 14)
         c = ["--connect", f"tcp/127.0.0.1:{central}"]
         start("store", "store", site, *c, "--root", str(tmp_path / "store"), "--commit-s", "1")
-        start("compensate", "compensate", site, *c)
+        start("compensate", "compensate", site, *c, "--state-dir", str(tmp_path / "compensate"))
         start("detect", "detect", site, *c)
         start("capture", "capture", site, "--connect", f"tcp/127.0.0.1:{pier}", "--roi")
         assert procs["capture"].wait(timeout=900) == 0

@@ -24,6 +24,7 @@ PROVIDER: dict[str, str] = {
     "capture": "services/capture",
     "detect": "services/detect",
     "compensate": "services/compensate",
+    "rebaseline": "services/compensate",
     "store": "services/store",
     "query": "services/store",
     "view": "services/view",

@@ -8,8 +8,11 @@ per (unit, method) except ``none``, and events ``(kind, subject, message)``.
 
 Datum (reference epoch, :mod:`bridgecam.compensate.datum`): per unit, the mean corners over the first
 ``datum_frames`` frames in which all its references and measuring targets are OK (never DOUBTFUL), or a datum
-loaded with :meth:`Compensator.set_datum` (a restart, ``bridgecam process --datum``). Until it is set the unit's
-records are NaN + ``REFERENCE_MISSING``.
+loaded with :meth:`Compensator.set_datum` (a restart, ``bridgecam process --datum``: no new reference is taken,
+the values continue on the same zero). Until it is set the unit's records are NaN + ``REFERENCE_MISSING``; a unit
+in ``hold`` (its saved datum could not be used) takes none by itself. A datum changes only by
+:meth:`Compensator.rebaseline`: the records stay on the old datum until the next ``datum_frames`` all-OK frames
+are averaged into the new one, then a ``rebaseline`` event carries both.
 
 Full pose, model selection (METHOD.md §4; :mod:`bridgecam.compensate.modelselect`): the camera's roll and its
 translation along the optical axis are estimated only while the data show them beyond their noise (else held at
@@ -23,7 +26,8 @@ Rules (DESIGN.md): a lost or doubtful target gives NaN with ``TARGET_LOST`` / ``
 value; a unit with fewer than two usable references gives NaN + ``REFERENCE_MISSING`` for the compensated
 methods; a degenerate unit gives NaN + ``DEGENERATE_UNIT`` and one ``degenerate_unit`` event.
 
-Event kinds: ``reference_set`` (message: the datum's JSON), ``pose_failed``, ``degenerate_unit``, ``target_lost``, ``target_doubtful``,
+Event kinds: ``datum_set`` (a new datum; message: its JSON, :meth:`Datum.to_json`), ``datum_loaded`` (a datum given
+to :meth:`set_datum`; its JSON), ``rebaseline`` (message: ``{"unit_id", "old", "new"}`` with both datums), ``pose_failed``, ``degenerate_unit``, ``target_lost``, ``target_doubtful``,
 ``target_recovered``, ``reference_missing``, ``reference_disagrees``, ``tilt_mismatch``, ``tilt_unchecked``,
 ``haze``, ``haze_cleared``. State changes are reported once, on the transition.
 
@@ -36,9 +40,10 @@ jitter completely. Above ``haze_threshold_mm`` the unit's records carry ``HAZE``
 
 from __future__ import annotations
 
+import json
 import logging
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -79,6 +84,8 @@ class _UnitState:
     ref_seq: int | None = None
     datum: Datum | None = None
     pending: list[tuple[int, int, F64, F64]] = field(default_factory=list)  # (seq, t_ns, corners, sigma) to average
+    rebaselining: bool = False  # collecting a new datum while the records stay on the old one
+    hold: bool = False  # no datum and none to be taken until rebaseline() (a saved datum could not be used)
     corners_ref: F64 = field(default_factory=lambda: np.zeros((0, 2, 2)))
     sigma_ref: F64 = field(default_factory=lambda: np.zeros((0, 2, 2)))
     centre_ref: F64 = field(default_factory=lambda: np.zeros((0, 2)))
@@ -197,6 +204,8 @@ class Compensator:
         never uses them.
     datums : mapping of unit id to Datum, optional
         Datums to start from (a restart; :meth:`set_datum`).
+    hold : iterable of unit ids
+        Units that take no datum by themselves (their saved one was unusable) until :meth:`rebaseline`.
     """
 
     def __init__(
@@ -208,6 +217,7 @@ class Compensator:
         large_sigma_mm: float = 2.0,
         use_doubtful: bool = False,
         datums: Mapping[str, Datum] | None = None,
+        hold: Iterable[str] = (),
     ) -> None:
         if isinstance(settings, SiteConfig):
             settings = CompensatorSettings.from_site(settings)
@@ -232,6 +242,9 @@ class Compensator:
         self.reset_reference()
         for d in (datums or {}).values():
             self.set_datum(d)
+        held = set(hold)
+        for st in self._units:
+            st.hold = st.unit.id in held and st.datum is None
 
     # ------------------------------------------------------------------ state
     def reset_reference(self) -> None:
@@ -245,6 +258,11 @@ class Compensator:
     def reference_seq(self) -> dict[str, int | None]:
         """Sequence number of the last frame of each unit's datum (None while not yet set)."""
         return {st.unit.id: st.ref_seq for st in self._units}
+
+    @property
+    def unit_targets(self) -> dict[str, tuple[str, ...]]:
+        """Each unit's targets in the datum's order (references first)."""
+        return {st.unit.id: tuple(st.ids) for st in self._units}
 
     @property
     def datums(self) -> dict[str, Datum]:
@@ -262,9 +280,29 @@ class Compensator:
             if st.unit.id == datum.unit_id:
                 datum.check_unit(st.unit.id, st.ids)
                 events: list[Event] = []
-                self._set_reference(st, datum, events)
+                st.hold = st.rebaselining = False
+                self._set_reference(st, datum, events, "datum_loaded")
                 return events
         raise DatumError(f"datum for unknown unit {datum.unit_id!r}")
+
+    def rebaseline(self, unit_ids: Iterable[str] | None = None) -> list[str]:
+        """Take a new datum for ``unit_ids`` (default every unit) from the next ``datum_frames`` all-OK frames.
+
+        Until then the records stay on the old datum; when the new one is set, a ``rebaseline`` event carries the
+        old and the new datum. Returns the units asked; raises :class:`~bridgecam.compensate.datum.DatumError`
+        for an unknown unit (and then changes nothing).
+        """
+        from bridgecam.compensate.datum import DatumError
+
+        by_id = {st.unit.id: st for st in self._units}
+        ids = list(by_id) if unit_ids is None else list(dict.fromkeys(unit_ids))
+        unknown = [u for u in ids if u not in by_id]
+        if unknown:
+            raise DatumError(f"unknown unit(s) {unknown}; units are {sorted(by_id)}")
+        for u in ids:
+            st = by_id[u]
+            st.rebaselining, st.hold, st.pending = True, False, []
+        return ids
 
     # ------------------------------------------------------------------ per frame
     def process(self, obs: FrameObservations) -> FrameResult:
@@ -321,9 +359,14 @@ class Compensator:
             return
         seqs, ts, cs, sgs = zip(*st.pending)
         st.pending = []
-        self._set_reference(st, average_datum(st.unit.id, st.ids, seqs, ts, cs, sgs), events)
+        old, rebaselining = st.datum, st.rebaselining
+        st.rebaselining = False
+        new = average_datum(st.unit.id, st.ids, seqs, ts, cs, sgs)
+        self._set_reference(st, new, events, "rebaseline" if rebaselining else "datum_set", old)
 
-    def _set_reference(self, st: _UnitState, datum: Datum, events: list[Event]) -> None:
+    def _set_reference(
+        self, st: _UnitState, datum: Datum, events: list[Event], kind: str, old: Datum | None = None
+    ) -> None:
         cam = self.camera
         c = np.asarray(datum.corners_xy_px, dtype=np.float64)
         spacing = np.array([self._spacing[i] for i in st.ids])
@@ -362,7 +405,11 @@ class Compensator:
         st.haze_count = st.haze_next = 0
         st.haze_on = False
         st.paper_ops = {}
-        events.append(("reference_set", st.unit.id, datum.to_json()))
+        if kind == "rebaseline":
+            both = {"unit_id": st.unit.id, "old": old.to_dict() if old else None, "new": datum.to_dict()}
+            events.append((kind, st.unit.id, json.dumps(both, separators=(",", ":"))))
+        else:
+            events.append((kind, st.unit.id, datum.to_json()))
         self._tilt_check(st, c, datum.sigma_xy_px, events)
 
     def _tilt_check(self, st: _UnitState, corners: F64, sigma: F64, events: list[Event]) -> None:
@@ -393,8 +440,9 @@ class Compensator:
         events: list[Event],
     ) -> None:
         state = [states[i] for i in st.ids]
-        if st.datum is None:
-            self._collect_datum(st, obs, states, events)
+        if st.datum is None or st.rebaselining:
+            if not st.hold:
+                self._collect_datum(st, obs, states, events)
             if st.datum is None:
                 for k, tid in enumerate(st.ids):
                     flags = int(DispFlag.REFERENCE_MISSING) | int(self._target_flag(state[k]))

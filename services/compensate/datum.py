@@ -1,16 +1,21 @@
 """A unit's datum (reference epoch) as data (DESIGN.md rule 15): build, serialise, persist, load.
 
 Every displacement of a unit is relative to its datum: the corner positions of all its targets at the reference
-epoch, averaged over ``datum_frames`` frames in which every target of the unit was OK. The datum is written to a
-local state file when it is set (atomic: temporary file, fsync, rename, fsync of the directory) and published as
-an event (``reference_set``, whose message is the datum's JSON); a restarted compensator, or ``bridgecam process
---datum FILE``, loads it instead of taking a new reference, so a restart never moves the zero. It changes only by
-an explicit re-baseline (``bridgecam compensate --rebaseline`` / ``bridgecam process --rebaseline``), which writes
-a ``rebaseline`` event with the old and the new datum.
+epoch, averaged over ``datum_frames`` frames in which every target of the unit was OK. The compensate service
+writes it to a local state file when it is set (atomic: temporary file, fsync, rename, fsync of the directory)
+and publishes it as an event the store keeps (``datum_set``, whose message is the datum's JSON); a restarted
+compensate, or ``bridgecam process --datum FILE``, loads it instead of taking a new reference (``datum_loaded``),
+so a restart never moves the zero. It changes only by an explicit re-baseline (``bridgecam rebaseline``), which
+writes a ``rebaseline`` event with the old and the new datum and rewrites the state file.
 
 State file: JSON ``{"version": 1, "units": {unit_id: datum}}``; a datum is ``{"version", "unit_id",
 "target_ids", "t_capture_ns", "seqs", "corners_xy_px", "sigma_xy_px"}`` (corners ``(n, 2, 2)`` px, targets in
-the unit's order: references first).
+the unit's order: references first). ``bridgecam process --save-datum`` writes the same format.
+
+Loading (:func:`plan_datums`, the one path of the service and ``process``) sorts each configured unit into
+*loaded* (a usable datum), *missing* (no file, or no entry for the unit: a new datum is taken and announced by
+``datum_set``) or *invalid* (the file or the entry cannot be used — unreadable, not JSON, wrong version, other
+targets: no new zero is taken silently; the unit waits for an explicit re-baseline).
 """
 
 from __future__ import annotations
@@ -19,7 +24,7 @@ import json
 import os
 import tempfile
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -155,25 +160,101 @@ def write_state(path: str | Path, datums: Mapping[str, Datum]) -> None:
         os.close(dfd)
 
 
-def read_state(path: str | Path) -> dict[str, Datum]:
-    """Read a state file written by :func:`write_state`; a missing file is an empty state."""
+def read_state_units(path: str | Path) -> tuple[dict[str, Datum], dict[str, str]]:
+    """Read a state file: the usable datums and, per unit whose entry cannot be used, the reason.
+
+    A missing file is an empty state. Raises :class:`DatumError` when the file as a whole cannot be used
+    (unreadable, not JSON, another version or layout).
+    """
     p = Path(path)
     try:
         text = p.read_text(encoding="utf-8")
     except FileNotFoundError:
-        return {}
-    except OSError as exc:
-        raise DatumError(f"cannot read datum file {p}: {exc.strerror or exc}") from None
+        return {}, {}
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DatumError(f"cannot read datum file {p}: {getattr(exc, 'strerror', None) or exc}") from None
     try:
         data = json.loads(text)
     except json.JSONDecodeError as exc:
         raise DatumError(f"datum file {p} is not valid JSON ({exc})") from None
     if not isinstance(data, dict) or data.get("version") != DATUM_VERSION or not isinstance(data.get("units"), dict):
         raise DatumError(f"datum file {p}: expected {{'version': {DATUM_VERSION}, 'units': {{...}}}}")
-    out = {}
+    out: dict[str, Datum] = {}
+    errors: dict[str, str] = {}
     for unit_id, d in data["units"].items():
-        datum = Datum.from_dict(d)
-        if datum.unit_id != unit_id:
-            raise DatumError(f"datum file {p}: entry {unit_id!r} holds the datum of unit {datum.unit_id!r}")
+        try:
+            if not isinstance(d, Mapping):
+                raise DatumError(f"entry {unit_id!r} is not an object")
+            datum = Datum.from_dict(d)
+            if datum.unit_id != unit_id:
+                raise DatumError(f"entry {unit_id!r} holds the datum of unit {datum.unit_id!r}")
+        except DatumError as exc:
+            errors[str(unit_id)] = f"datum file {p}: {exc}"
+            continue
         out[unit_id] = datum
+    return out, errors
+
+
+def read_state(path: str | Path) -> dict[str, Datum]:
+    """Read a state file written by :func:`write_state`; a missing file is an empty state; any unusable entry
+    raises :class:`DatumError`."""
+    out, errors = read_state_units(path)
+    if errors:
+        raise DatumError("; ".join(errors.values()))
     return out
+
+
+@dataclass
+class DatumPlan:
+    """What a state file gives the configured units (see the module docstring).
+
+    Attributes
+    ----------
+    loaded : dict unit id -> Datum
+        Usable datums, to start from.
+    missing : list of str
+        Units with no saved datum: they take a new one (``datum_set``).
+    invalid : dict unit id -> reason
+        Units whose saved datum cannot be used: they take none until an explicit re-baseline.
+    file_error : str
+        Why the file as a whole could not be used ("" when it could, or when there is none).
+    exists : bool
+        Whether the file exists.
+    ignored : list of str
+        Entries for units the site does not have (kept out of the compensator, logged).
+    """
+
+    path: Path
+    loaded: dict[str, Datum] = field(default_factory=dict)
+    missing: list[str] = field(default_factory=list)
+    invalid: dict[str, str] = field(default_factory=dict)
+    file_error: str = ""
+    exists: bool = False
+    ignored: list[str] = field(default_factory=list)
+
+
+def plan_datums(path: str | Path, unit_targets: Mapping[str, Sequence[str]]) -> DatumPlan:
+    """Match the datums of the state file ``path`` against the units ``unit_id -> target ids`` (references first,
+    :attr:`Compensator.unit_targets`): never raises for a bad file, the plan says why."""
+    p = Path(path)
+    plan = DatumPlan(path=p, exists=p.exists())
+    try:
+        datums, errors = read_state_units(p)
+    except DatumError as exc:
+        plan.file_error = str(exc)
+        plan.invalid = {u: str(exc) for u in unit_targets}
+        return plan
+    for unit_id, ids in unit_targets.items():
+        if unit_id in errors:
+            plan.invalid[unit_id] = errors[unit_id]
+        elif unit_id not in datums:
+            plan.missing.append(unit_id)
+        else:
+            try:
+                datums[unit_id].check_unit(unit_id, ids)
+            except DatumError as exc:
+                plan.invalid[unit_id] = f"datum file {p}: {exc}"
+                continue
+            plan.loaded[unit_id] = datums[unit_id]
+    plan.ignored = sorted((set(datums) | set(errors)) - set(unit_targets))
+    return plan

@@ -2,18 +2,33 @@
 
 The numbers come from :class:`bridgecam.compensate.compensator.Compensator`, the same core
 ``bridgecam process`` runs; threshold alarms from :mod:`bridgecam.compensate.alarms`.
+
+Datum (DESIGN.md rule 15, :mod:`bridgecam.compensate.datumstate`): loaded at start from
+``<state-dir>/datum-<bridge>-<camera>.json``; a new one is written there before its ``datum_set`` event is
+published; it changes only when ``bridgecam rebaseline`` asks, by a query on
+``bridgecam/<bridge>/<camera>/compensate/rebaseline`` (:func:`rebaseline_key`).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
+import threading
+from collections import deque
+from typing import Any
 
-from bridgecam.common.runtime import Message
+import zenoh
+
+from bridgecam.common.runtime import Message, Service
 from bridgecam.common.svcargs import EXIT_CONFIG, add_service_arguments, load_site_or_exit, make_service
 from bridgecam.compensate.alarms import AlarmState
 from bridgecam.compensate.compensator import Compensator, CompensatorSettings
+from bridgecam.compensate.datum import DatumError
+from bridgecam.compensate.datumstate import SEVERITY as DATUM_SEVERITY
+from bridgecam.compensate.datumstate import DatumState, start_compensator, state_path
 from bridgecam.schemas import messages
+from bridgecam.schemas.keys import Keys
 
 log = logging.getLogger("bridgecam.compensate")
 
@@ -25,32 +40,100 @@ _SEVERITY = {
     "reference_disagrees": "warning",
     "tilt_mismatch": "warning",
     "haze": "warning",
+    **DATUM_SEVERITY,
 }
+
+
+def rebaseline_key(keys: Keys) -> str:
+    """The key compensate answers re-baseline queries on."""
+    return f"{keys.base}/compensate/rebaseline"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_service_arguments(p)
+    p.add_argument(
+        "--state-dir",
+        default="data/compensate",
+        help="folder of the datum state file datum-<bridge>-<camera>.json (default data/compensate)",
+    )
+
+
+class _Rebaseliner:
+    """Re-baseline queries: received on their own thread, answered on the service's worker."""
+
+    def __init__(self, svc: Service, comp: Compensator) -> None:
+        self.svc = svc
+        self.comp = comp
+        self._queries: deque[Any] = deque(maxlen=64)
+        self._q = svc.session.declare_queryable(rebaseline_key(svc.keys), zenoh.handlers.FifoChannel(16))
+        threading.Thread(target=self._receive, name="rebaseline", daemon=True).start()
+        svc.every(0.1, self.answer, "rebaseline")
+
+    def _receive(self) -> None:
+        while True:
+            try:
+                query = self._q.recv()
+            except Exception:
+                return
+            self._queries.append(query)
+
+    def answer(self) -> None:
+        while self._queries:
+            query = self._queries.popleft()
+            try:
+                params = dict(p.split("=", 1) for p in str(query.parameters).split(";") if "=" in p)
+                units = [u for u in params.get("unit", "").split(",") if u] or None
+                by = params.get("by", "") or "?"
+                try:
+                    asked = self.comp.rebaseline(units)
+                except DatumError as exc:
+                    log.warning("rebaseline asked by %s refused: %s", by, exc)
+                    query.reply_err(json.dumps({"error": str(exc)}))
+                    continue
+                frames = self.comp.settings.datum_frames
+                text = (
+                    f"re-baseline of unit(s) {', '.join(asked)} asked by {by}: the new datum is the mean of the next "
+                    f"{frames} frame(s) with every target OK; records stay on the old datum until then"
+                )
+                log.warning("%s", text)
+                for u in asked:
+                    self.svc.event("rebaseline_requested", u, text, severity="info")
+                answer = {"units": asked, "datum_frames": frames, "by": by, "instance": self.svc.instance}
+                query.reply(rebaseline_key(self.svc.keys), json.dumps(answer))
+            except Exception as exc:
+                log.warning("rebaseline query failed: %s", exc)
+                try:
+                    query.reply_err(f"{type(exc).__name__}: {exc}")
+                except Exception:
+                    pass
+            finally:
+                query.drop()
 
 
 def run(args: argparse.Namespace) -> int:
     site = load_site_or_exit(args.site)
     if site is None:
         return EXIT_CONFIG
-    comp = Compensator(CompensatorSettings.from_site(site))
-    alarms = AlarmState(list(site.alarms))
     bridge, camera = site.bridge, site.camera.id
+    path = state_path(args.state_dir, bridge, camera)
+    comp, plan, start_events = start_compensator(CompensatorSettings.from_site(site), path)
+    state = DatumState(comp, path, plan)
+    alarms = AlarmState(list(site.alarms))
     with make_service("compensate", site, args) as svc:
         disp_pub = svc.publisher("displacements")
         motion_pub = svc.publisher("motion")
+        for kind, subject, text in start_events:
+            svc.event(kind, subject, text, severity=_SEVERITY.get(kind, "info"))
 
         def on_corners(msg: Message) -> None:
             obs = messages.observations_from_table(msg.batch)
             res = comp.process(obs)
+            events = res.events + state.after(res.events)  # the file first: an event never gets ahead of it
             if res.displacements:
                 disp_pub.put(messages.displacements_table(res.displacements, bridge, camera))
             if res.motion:
                 motion_pub.put(messages.motion_table(res.motion, bridge, camera))
-            for kind, subject, text in res.events:
+            for kind, subject, text in events:
                 svc.event(kind, subject, text, severity=_SEVERITY.get(kind, "info"), seq=res.seq)
             for d in res.displacements:
                 if d.method != comp.primary:
@@ -58,5 +141,6 @@ def run(args: argparse.Namespace) -> int:
                 for kind, severity, subject, text in alarms.update(d):
                     svc.event(kind, subject, text, severity=severity, seq=res.seq)
 
+        _Rebaseliner(svc, comp)
         svc.subscribe("corners", on_corners)
         return svc.run()
