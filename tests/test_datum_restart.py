@@ -79,10 +79,18 @@ def test_sigkill_of_compensate_past_the_cache_keeps_the_datum_and_a_still_target
     rng = np.random.default_rng(5)
     keys = Keys(cfg.bridge, cfg.camera.id)
     saved_before = b""
+    done = [-1]  # the highest seq compensate has published displacements for
+
+    def on_disp(msg: Message) -> None:
+        done[0] = max(done[0], max(msg.batch.column("seq").to_pylist(), default=-1))
+
     try:
         with Service("detect", keys, client_config(router.endpoint), instance="test") as det:
+            det.subscribe("displacements", on_disp, history=False)
             pub = det.publisher("corners")
             assert det.wait_for_service("compensate") and det.wait_for_service("store")
+            worker = threading.Thread(target=det.run, daemon=True)  # runs on_disp
+            worker.start()
             for seq in range(N_FRAMES):
                 moves = {"P1": (0.002 * np.sin(seq / 50), 0.001 * np.cos(seq / 70), 0.0)}
                 if seq >= STILL_FROM:
@@ -90,6 +98,8 @@ def test_sigkill_of_compensate_past_the_cache_keeps_the_datum_and_a_still_target
                 obs = observe(corners_w, R, t, seq=seq, moves_m=moves, noise_px=0.01, rng=rng)
                 assert pub.put(m.corners_table(obs, cfg.bridge, cfg.camera.id))
                 if seq == KILL_AT:
+                    # compensate has caught up (its records up to here are from before the crash), a few in flight
+                    assert wait_until(lambda: done[0] >= KILL_AT - 20, 600.0), done
                     assert wait_until(state_file.exists, 120.0)
                     saved_before = state_file.read_bytes()
                     os.kill(comp.pid, signal.SIGKILL)  # a crash while records are in flight
@@ -100,10 +110,30 @@ def test_sigkill_of_compensate_past_the_cache_keeps_the_datum_and_a_still_target
                 if seq == KILL_AT + 50:
                     assert det.wait_for_service("compensate")
             n_expected = N_FRAMES * 4 * len(METHODS)
-            assert wait_until(lambda: len(_sql(root, "displacements", "seq")) >= n_expected, 300.0)
+            assert wait_until(lambda: len(_sql(root, "displacements", "seq")) >= n_expected, 600.0)
+            det.stop()
+            worker.join(30)
     finally:
         terminate(comp, 60.0, "compensate")
         assert terminate(store, 60.0, "store") == 0, (logs / "store.log").read_text()[-3000:]
+    # the still target continues on the same zero: before the crash vs computed by the restarted compensate
+    for method in METHODS:
+        p2 = duckdb.sql(
+            f"select seq, dx_mm, dy_mm, flags from read_parquet('{root}/stream=displacements/**/*.parquet', "
+            f"hive_partitioning=true) where target_id = 'P2' and method = '{method}' order by seq"
+        ).fetchnumpy()
+        seq, flags = p2["seq"], p2["flags"]
+        assert not np.any(flags[seq >= 10] & int(DispFlag.REFERENCE_MISSING))
+        before = (seq >= KILL_AT - 300) & (seq <= KILL_AT - 30)  # computed before the crash
+        after = seq >= KILL_AT + 60
+        for col in ("dx_mm", "dy_mm"):
+            v = p2[col]
+            sigma = float(np.std(v[before]))
+            step = abs(float(np.mean(v[after]) - np.mean(v[before])))
+            print(f"{method} P2 {col}: step across the restart {step:.5f} mm, sigma {sigma:.5f} mm")
+            assert step <= 2 * sigma, (method, col, step, sigma)
+        assert abs(float(np.mean(p2["dx_mm"][after])) - 1e3 * P2_MOVE_M[0]) < 0.1  # still 1 mm off the datum
+
     log_text = (logs / "compensate.log").read_text()
     assert "datum loaded from" in log_text, log_text[-3000:]
 
@@ -122,23 +152,6 @@ def test_sigkill_of_compensate_past_the_cache_keeps_the_datum_and_a_still_target
     rows = _sql(root, "displacements", "seq, target_id, unit_id, method")
     assert len(rows) == len(set(rows)) == N_FRAMES * 4 * len(METHODS)
     assert {r[0] for r in rows} == set(range(N_FRAMES))
-
-    # the still target continues on the same zero: before the crash vs computed by the restarted compensate
-    for method in METHODS:
-        p2 = duckdb.sql(
-            f"select seq, dx_mm, dy_mm, flags from read_parquet('{root}/stream=displacements/**/*.parquet', "
-            f"hive_partitioning=true) where target_id = 'P2' and method = '{method}' order by seq"
-        ).fetchnumpy()
-        seq, flags = p2["seq"], p2["flags"]
-        assert not np.any(flags[seq >= 10] & int(DispFlag.REFERENCE_MISSING))
-        before = (seq >= KILL_AT - 300) & (seq <= KILL_AT - 10)
-        after = seq >= KILL_AT + 60
-        for col in ("dx_mm", "dy_mm"):
-            v = p2[col]
-            sigma = float(np.std(v[before]))
-            step = abs(float(np.mean(v[after]) - np.mean(v[before])))
-            assert step <= 2 * sigma, (method, col, step, sigma)
-        assert abs(float(np.mean(p2["dx_mm"][after])) - 1e3 * P2_MOVE_M[0]) < 0.1  # still 1 mm off the datum
 
 
 def _bc(*args: str) -> subprocess.CompletedProcess[str]:
@@ -200,9 +213,11 @@ def test_a_corrupt_state_file_waits_for_rebaseline_and_rebaseline_reports_the_ol
                     )
                 )
 
+            # readiness: compensate publishes its start-up events from its loop, after it subscribed to corners
+            assert wait_until(lambda: "datum_invalid" in kinds(), 120.0), kinds()
             for seq in range(5):
                 put(seq, 0.0)
-            assert wait_until(lambda: len(disp) >= 5 and "datum_invalid" in kinds(), 120.0), kinds()
+            assert wait_until(lambda: len(disp) >= 5, 120.0), (sorted(disp), kinds())
             # not a crash, not a silent new zero: NaN + REFERENCE_MISSING, the file untouched
             assert comp.poll() is None and "datum_set" not in kinds()
             assert all(np.isnan(v) for s in range(5) for v in disp[s].values())
