@@ -26,9 +26,9 @@ Rules (DESIGN.md): a lost or doubtful target gives NaN with ``TARGET_LOST`` / ``
 value; a unit with fewer than two usable references gives NaN + ``REFERENCE_MISSING`` for the compensated
 methods; a degenerate unit gives NaN + ``DEGENERATE_UNIT`` and one ``degenerate_unit`` event.
 
-Event kinds: ``datum_set`` (a new datum; message: its JSON, :meth:`Datum.to_json`), ``datum_loaded`` (a datum given
-to :meth:`set_datum`; its JSON), ``rebaseline`` (message: ``{"unit_id", "old", "new"}`` with both datums), ``pose_failed``, ``degenerate_unit``, ``target_lost``, ``target_doubtful``,
-``target_recovered``, ``reference_missing``, ``reference_disagrees``, ``tilt_mismatch``, ``tilt_unchecked``,
+Event kinds: ``datum_set`` (a new datum; message: its JSON, :meth:`Datum.to_json`), ``datum_loaded`` (a datum
+given to :meth:`set_datum`; its JSON), ``rebaseline`` (message: ``{"unit_id", "old", "new"}`` with both datums),
+``pose_failed``, ``degenerate_unit``, ``target_lost``, ``target_doubtful``, ``target_recovered``, ``reference_missing``, ``reference_disagrees``, ``tilt_mismatch``, ``tilt_unchecked``,
 ``haze``, ``haze_cleared``. State changes are reported once, on the transition.
 
 Haze indicator (METHOD.md §4): per unit, the rolling standard deviation over ``haze_window_frames`` of the
