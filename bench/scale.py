@@ -233,7 +233,7 @@ def wire(args: argparse.Namespace) -> int:
     """Bytes on the wire per target per frame: ROI messages at several margins, and corner observations."""
     from bridgecam.capture.producer import Producer
     from bridgecam.detect.frameview import RoiFrame
-    from bridgecam.detect.tracker import Tracker
+    from bridgecam.detect.tracker import ROI_SETTLE_FRAMES, Tracker
     from bridgecam.schemas import messages
     from bridgecam.schemas.codec import encode
     from bridgecam.schemas.site import parse_site
@@ -247,7 +247,7 @@ def wire(args: argparse.Namespace) -> int:
         site = parse_site(data)
         prod, tracker = Producer(site, n_frames=args.frames, roi=True), Tracker(site)
         n_t = len(site.targets)
-        roi_b, roi_zstd, corner_b, corner_ok, lost = [], [], [], [], 0
+        roi_b, roi_zstd, corner_b, corner_ok, lost, margins = [], [], [], [], 0, []
         regions = None
         shape_hw = (site.camera.height_px, site.camera.width_px)
         while (cap := prod.next(regions)) is not None:
@@ -256,9 +256,11 @@ def wire(args: argparse.Namespace) -> int:
             obs = tracker.process(
                 RoiFrame([(c.x0, c.y0, c.pixels) for c in crops], shape_hw), cap.seq, cap.t_capture_ns
             )
-            steady = regions is not None and cap.seq >= 3  # after acquisition: regions follow the prediction
+            # steady: after acquisition and the settling frames that keep the widest margin (ROI_SETTLE_FRAMES)
+            steady = regions is not None and cap.seq >= 3 + ROI_SETTLE_FRAMES
             found = sum(1 for o in obs.targets.values() if np.isfinite(o.corners_xy_px).all())
             if steady:
+                margins.extend(tracker.roi_margin_px(t.id) for t in site.targets)
                 roi_b.append(len(msg))
                 roi_zstd.append(len(pa.Codec("zstd", 1).compress(msg)))
                 lost += n_t - found
@@ -269,6 +271,7 @@ def wire(args: argparse.Namespace) -> int:
         rows.append(
             {
                 "margin_px": margin,
+                "steady_margin_px_mean": float(np.mean(margins)),
                 "targets": n_t,
                 "frames_steady": len(roi_b),
                 "roi_bytes_per_target_frame": per_t,
@@ -280,13 +283,13 @@ def wire(args: argparse.Namespace) -> int:
         )
     print(f"scenario {args.scenario}: {rows[0]['targets']} targets, {args.frames} frames, steady tracking")
     print(
-        f"{'margin px':>9s} {'ROI B/target':>12s} {'zstd-1 B/t':>10s} {'corners B/t':>11s} {'lost':>5s}"
+        f"{'margin px':>9s} {'steady':>6s} {'ROI B/target':>12s} {'zstd-1 B/t':>10s} {'corners B/t':>11s} {'lost':>5s}"
         f" {'ROI Mbit/s @90fps':>18s} {'zstd Mbit/s':>11s} {'corners Mbit/s':>14s}"
     )
     for r in rows:
         k = r["targets"] * 90 * 8 / 1e6
         print(
-            f"{r['margin_px']:9d} {r['roi_bytes_per_target_frame']:12.0f} {r['roi_zstd1_bytes_per_target_frame']:10.0f}"
+            f"{r['margin_px']:9d} {r['steady_margin_px_mean']:6.1f} {r['roi_bytes_per_target_frame']:12.0f} {r['roi_zstd1_bytes_per_target_frame']:10.0f}"
             f" {r['corner_bytes_per_target_frame']:11.0f} {r['target_frames_lost_steady']:5d}"
             f" {r['roi_bytes_per_target_frame'] * k:18.1f} {r['roi_zstd1_bytes_per_target_frame'] * k:11.1f}"
             f" {r['corner_bytes_per_target_frame'] * k:14.2f}"
@@ -312,7 +315,9 @@ def main() -> int:
     pw = sub.add_parser("wire", help="bytes per target per frame on the wire: ROI at several margins, corners")
     pw.add_argument("--scenario", default="two-span")
     pw.add_argument("--frames", type=int, default=60)
-    pw.add_argument("--margins", type=int, nargs="+", default=[64, 32, 16, 8])
+    pw.add_argument(
+        "--margins", type=int, nargs="+", default=[64, 24], help="widest ROI margins (roi_margin_px) to compare"
+    )
     pw.set_defaults(fn=wire)
     args = p.parse_args()
     return int(args.fn(args))

@@ -265,9 +265,16 @@ class Service:
         """Run ``fn`` on the worker thread at shutdown, after the inboxes are drained (e.g. flush a journal)."""
         self._stop_hooks.append(fn)
 
-    def event(self, kind: str, subject: str, message: str, severity: str = "info", seq: int = -1) -> None:
-        """Publish one ``events`` record (from the worker thread; other threads queue it)."""
-        ev = messages.Event(kind, subject, message, severity, seq, time.time_ns())
+    def event(
+        self, kind: str, subject: str, message: str, severity: str = "info", seq: int = -1, t_ns: int | None = None
+    ) -> None:
+        """Publish one ``events`` record (from the worker thread; other threads queue it).
+
+        ``t_ns`` (default now): an event found in a frame's data carries that frame's capture time, so the
+        same frame processed again (a restarted service replaying its input) gives the same row, which the
+        store keeps once.
+        """
+        ev = messages.Event(kind, subject, message, severity, seq, time.time_ns() if t_ns is None else int(t_ns))
         if threading.current_thread() is self._worker_thread:
             self._publish_events([ev])
         else:

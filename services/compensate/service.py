@@ -134,12 +134,12 @@ def run(args: argparse.Namespace) -> int:
             if res.motion:
                 motion_pub.put(messages.motion_table(res.motion, bridge, camera))
             for kind, subject, text in events:
-                svc.event(kind, subject, text, severity=_SEVERITY.get(kind, "info"), seq=res.seq)
+                svc.event(kind, subject, text, severity=_SEVERITY.get(kind, "info"), seq=res.seq, t_ns=res.t_capture_ns)
             for d in res.displacements:
                 if d.method != comp.primary:
                     continue
                 for kind, severity, subject, text in alarms.update(d):
-                    svc.event(kind, subject, text, severity=severity, seq=res.seq)
+                    svc.event(kind, subject, text, severity=severity, seq=res.seq, t_ns=res.t_capture_ns)
 
         _Rebaseliner(svc, comp)
         svc.subscribe("corners", on_corners)
