@@ -101,6 +101,10 @@ BLOCK_WAIT_US = 300_000_000
 """How long a BLOCK send may wait for the link before zenoh closes it, µs (zenoh's default: 5 s)."""
 
 
+QUERY_TIMEOUT_MS = 60_000
+"""Default timeout of the session's queries, ms (zenoh's default: 10 s), advanced subscribers' history included."""
+
+
 def _insert(conf: zenoh.Config, key: str, value: Any, origin: str) -> None:
     try:
         conf.insert_json5(key, json.dumps(value))
@@ -170,6 +174,10 @@ def zenoh_config(
     # than this (default 5 s), losing what was in flight. A consumer that pauses longer (a first JIT compile, a
     # busy machine) must slow the producer, not cut the link: wait up to 5 min (--cfg can change it).
     _insert(conf, "transport/link/tx/queue/congestion_control/block/wait_before_close", BLOCK_WAIT_US, "block wait")
+    # an advanced subscriber's history and recovery queries (a restarted store fetching what it missed from a
+    # publisher's cache) use the session's default query timeout (zenoh: 10 s); on a busy machine an answer of
+    # a thousand samples can take longer, and what a timed-out query missed is lost: wait up to a minute
+    _insert(conf, "queries_default_timeout", QUERY_TIMEOUT_MS, "query timeout")
 
     scouting = _get(args, "multicast_scouting")
     if scouting is None and not path:
