@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -191,102 +192,15 @@ def with_tilt(site: SiteConfig, tilt_deg: float) -> SiteConfig:
 
 
 # ------------------------------------------------------------------------------------------------- scenes
-def clear_two_reference_scene(
-    n_frames: int = 900,
-    fps: float = 90.0,
-    seed: int = 11,
-    depths_m: Sequence[float] = (80.0, 90.0, 100.0, 110.0, 120.0),
-    lateral_m: float | Sequence[float] = (1.5, -1.5, 1.5, -1.5, 1.5),
-    height_m: float = 0.5,
-    pitch_rms_rad: float = 40e-6,
-    motion_scale: float = 1.0,
-) -> Scene:
-    """A clear outdoor site with two references (issue 8's table): five plates ``depths_m`` away, ``lateral_m`` to the
-    side of (one value or one per plate; default alternately +-1.5 m, so the plates are not on one line) and
-    ``height_m`` below the optical axis, references first and last; no heat haze;
-    the camera's pitch drifts and passing cars shake it (rotations about a tripod foot 1 m below the camera, small
-    yaw and roll). The paper's 135 mm camera, tilt 5.1 deg right."""
-    from bridgecam.sim.motion import CameraMotionSeries, slow_drift, traffic_bursts
-    from bridgecam.sim.scene import CameraSpec, SimTarget, UnitSpec
+def clear_two_reference_scene(**kw: Any) -> Scene:
+    """Issue 8's clear two-reference site: :func:`bridgecam.sim.scenarios.clear_two_ref` (scenario "clear-two-ref")."""
+    from bridgecam.sim.scenarios import clear_two_ref
 
-    spec = CameraSpec()
-    rng = np.random.default_rng(seed)
-    ids = [f"T{k + 1}" for k in range(len(depths_m))]
-    roles = ["reference"] + ["measuring"] * (len(ids) - 2) + ["reference"]
-    lat = np.broadcast_to(np.asarray(lateral_m, dtype=np.float64), (len(ids),))
-    targets = [SimTarget(i, r, np.array([x, height_m, z])) for i, r, x, z in zip(ids, roles, lat, depths_m)]
-    pitch = 0.7 * slow_drift(n_frames, fps, rng)[:, 0] + 0.5 * traffic_bursts(n_frames, fps, rng)[:, 0]
-    yaw = 0.3 * slow_drift(n_frames, fps, rng)[:, 0] + 0.3 * traffic_bursts(n_frames, fps, rng)[:, 0]
-    rollz = 0.1 * traffic_bursts(n_frames, fps, rng)[:, 0]
-    rot = np.column_stack([pitch, yaw, rollz]) * pitch_rms_rad * motion_scale
-    rot -= rot[0]
-    motion = CameraMotionSeries(rot, np.zeros((n_frames, 3))).about_pivot(np.array([0.0, 1.0, 0.0]))
-    return Scene(
-        camera=spec.model(),
-        fps=fps,
-        n_frames=n_frames,
-        targets=targets,
-        camera_motion=motion,
-        seed=seed,
-        name="clear-two-ref",
-        camera_spec=spec,
-        units=[UnitSpec("U1", (ids[0], ids[-1]), tuple(ids[1:-1]))],
-    )
+    return clear_two_ref(**kw)
 
 
-def out_of_plane_roll_scene(
-    n_frames: int = 600,
-    fps: float = 30.0,
-    seed: int = 12,
-    depths_m: Sequence[float] = (20.0, 25.0, 30.0, 35.0, 40.0),
-    roll_deg: float = 0.08,
-    tz_amplitude_m: float = 0.040,
-    target_z_amplitude_m: float = 0.060,
-    target_z_hz: float = 0.3,
-) -> Scene:
-    """Issue 8's out-of-plane scene: camera roll ``roll_deg``, camera motion along the optical axis
-    +-``tz_amplitude_m``, measuring targets moving +-``target_z_amplitude_m`` along the bridge at ``target_z_hz``
-    (two references, ``depths_m``), plus a little pitch/yaw; a 50 mm lens so that the near plates fit."""
-    from bridgecam.sim.motion import CameraMotionSeries, band_noise
-    from bridgecam.sim.scene import CameraSpec, SimTarget, UnitSpec
+def out_of_plane_roll_scene(**kw: Any) -> Scene:
+    """Issue 8's out-of-plane scene: :func:`bridgecam.sim.scenarios.out_of_plane_roll` ("out-of-plane-roll")."""
+    from bridgecam.sim.scenarios import out_of_plane_roll
 
-    spec = CameraSpec(focal_length_mm=50.0)
-    cam = spec.model()
-    rng = np.random.default_rng(seed)
-    ids = [f"T{k + 1}" for k in range(len(depths_m))]
-    roles = ["reference"] + ["measuring"] * (len(ids) - 2) + ["reference"]
-    W, H = spec.width_px, spec.height_px
-    n = len(ids)
-    xs = np.linspace(0.40, 0.08, n) * W + (W - 1) / 2.0
-    ys = np.linspace(0.25, 0.08, n) * H + (H - 1) / 2.0
-    pts = cam.back_project(np.column_stack([xs, ys]), np.asarray(depths_m, dtype=np.float64))
-    targets = [SimTarget(i, r, p) for i, r, p in zip(ids, roles, pts)]
-    t = np.arange(n_frames) / fps
-    rot = np.zeros((n_frames, 3))
-    rot[:, 2] = np.deg2rad(roll_deg) * np.sin(2 * np.pi * 0.11 * t)
-    rot[:, 0] = 50e-6 * band_noise(n_frames, fps, 0.05, 2.0, rng)[:, 0]
-    rot[:, 1] = 50e-6 * band_noise(n_frames, fps, 0.05, 2.0, rng)[:, 0]
-    tr = np.zeros((n_frames, 3))
-    tr[:, 2] = tz_amplitude_m * np.sin(2 * np.pi * 0.07 * t)
-    rot -= rot[0]
-    tm = {}
-    for k, tid in enumerate(ids):
-        if roles[k] != "measuring":
-            continue
-        m = np.zeros((n_frames, 3))
-        m[:, 2] = target_z_amplitude_m * np.sin(2 * np.pi * target_z_hz * t + k)
-        m[:, 0] = 1e-3 * np.sin(2 * np.pi * 0.2 * t + 2 * k)
-        m[:, 1] = 2e-3 * np.sin(2 * np.pi * 0.15 * t + k)
-        tm[tid] = m - m[0]
-    return Scene(
-        camera=cam,
-        fps=fps,
-        n_frames=n_frames,
-        targets=targets,
-        camera_motion=CameraMotionSeries(rot, tr),
-        target_motion=tm,
-        seed=seed,
-        name="out-of-plane-roll",
-        camera_spec=spec,
-        units=[UnitSpec("U1", (ids[0], ids[-1]), tuple(ids[1:-1]))],
-    )
+    return out_of_plane_roll(**kw)

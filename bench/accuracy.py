@@ -7,18 +7,27 @@ independent tasks (one per corner part, compensation scenario and end-to-end run
 (``--workers``, default 2), longest first; each worker is single-threaded (NUMBA_NUM_THREADS=1, cv2 one thread).
 
 1. Corner localisation: bench/corners.py's (a) reference condition (bridgecam vs cornerSubPix, chess-corners,
-   pyidi LK) and (b) noise/blur/contrast sweep, each with the Cramér-Rao bound beside.
-2. Compensation model error: bench/compensation.py with exact corners (no noise, no rendering). Requirements:
-   paper <= 0.1 % and full pose <= 0.01 % of the uncorrected error (radial RMSE ratio) on the slide-table, outdoor
-   and bridge-model scenarios; full pose max |error| <= 0.01 mm on roll, z-motion and out-of-plane (the last with
-   out_of_plane=True, out_of_plane_window_s=0).
-3. End to end (bridgecam.app.evaluate: render -> Tracker -> Compensator, the live services' code), frames subsampled
-   evenly over each run, frame 0 (the reference) first; RMSE over all measuring targets and all frames but the
-   reference frame. Primary method full_pose with also_compute paper and none (one run gives all three).
-   Requirements: uncorrected RMSE of each outdoor run within +-20 % of the paper's "without" column; reduction
-   >= 97 % in x and y in every outdoor run without haze; corrected RMSE <= 1.2 x the corrected RMSE of the same
-   scene with a still camera (``motion_scale=0``: same targets, seed, noise draws and frames); results change by
-   <= 0.01 mm when the configured tilt is off by +-0.2 deg (compensation re-run on the kept observations).
+   pyidi LK) and (b) noise/blur/contrast sweep, each with the Cramér-Rao bound beside. This is a refiner
+   micro-benchmark: its guesses are truth +- 1 px. Part 3 uses the tracker's own guesses.
+2. Compensation model error: bench/compensation.py with exact corners (no noise, no rendering), the site's default
+   [compensation]. Requirements: paper <= 0.1 % and full pose <= 0.01 % of the uncorrected error (radial RMSE
+   ratio) on the slide-table, outdoor, bridge-model and clear two-reference scenarios; full pose max |error| <=
+   0.01 mm on roll, z-motion, out-of-plane and out-of-plane-roll (where the paper's method fails).
+3. End to end (bridgecam.app.evaluate: render -> Tracker -> Compensator, the code path of `bridgecam process`),
+   frames subsampled evenly over each run, frame 0 (the datum) first. Site configs carry only what an installer
+   knows (sim.scenarios.installer_site_config: approximate positions off by up to +-30 px, seeded; no search
+   regions); the tracker acquires the plates and guesses every corner itself. Primary method = the site default
+   (full_pose, model selection auto) with also_compute paper and none; beside it the floors it does not define:
+   the paper's method on the same detector corners and on the exact corners (truth projection). Coverage (share of
+   frames with a finite value) beside every RMSE. Requirements: default <= 1.05 x the paper's RMSE on the same
+   corners (pooled over the measuring targets, x and y) on every run; coverage >= 99 % for every measuring target
+   (every scene keeps its plates visible); out-of-plane runs <= 0.05 mm per target and axis; reduction >= 97 %
+   on the outdoor runs without haze; <= 0.01 mm change for the configured tilt off by +-0.2 deg. The outdoor
+   uncorrected RMSE against the paper's "without" column is the scenes' calibration (their motion is sized to
+   it), printed as such.
+
+Exit status 1 when any check fails. Default frame counts keep the whole bench to a few minutes on 2 busy cores;
+``--long`` runs 4x the frames.
 """
 
 from __future__ import annotations
@@ -49,7 +58,6 @@ import compensation as comp_bench  # noqa: E402
 import corners as corners_bench  # noqa: E402
 
 from bridgecam.app.evaluate import (  # noqa: E402
-    EvalResult,
     evaluate_scene,
     recompensate,
     subsample,
@@ -61,7 +69,7 @@ from bridgecam.sim.scenarios import (  # noqa: E402
     PAPER_CORRECTED_RMSE_MM,
     PAPER_UNCORRECTED_RMSE_MM,
     get_scenario,
-    scene_site_config,
+    installer_site_config,
     uncorrected_rmse_mm,
 )
 
@@ -71,8 +79,12 @@ OUT = BENCH / "results" / "accuracy.json"
 OUTDOOR = [f"outdoor-{d}-{L}" for d, L in PAPER_UNCORRECTED_RMSE_MM]
 SLIDE = ["slide-x", "slide-y", "slide-rot-y", "slide-rot-x"]
 BRIDGE = ["bridge-model"]
-COMP_RATIO_ROWS = SLIDE + OUTDOOR + BRIDGE
-COMP_ABS_ROWS = ["roll", "z-motion", "out-of-plane"]
+CLEAR = ["clear-two-ref"]  # issue 8's clear outdoor two-reference site
+BEYOND = ["roll", "z-motion", "out-of-plane", "out-of-plane-roll"]  # outside the paper's model
+OUT_OF_PLANE = ["out-of-plane", "out-of-plane-roll"]
+COMP_RATIO_ROWS = SLIDE + OUTDOOR + BRIDGE + CLEAR
+COMP_ABS_ROWS = BEYOND
+E2E_ROWS = SLIDE + OUTDOOR + BRIDGE + CLEAR + BEYOND
 METHODS = ("full_pose", "paper")  # compensated methods; "none" gives the uncorrected error
 PRIMARY = "full_pose"
 
@@ -81,7 +93,9 @@ FULL_RATIO_LIMIT = 1e-4  # full pose: <= 0.01 %
 FULL_ABS_LIMIT_MM = 0.01  # full pose on roll / z-motion / out-of-plane
 UNCORR_TOL = 0.20  # uncorrected RMSE within +-20 % of the paper's "without"
 REDUCTION_MIN = 0.97
-FLOOR_FACTOR = 1.2
+PAPER_FACTOR = 1.05  # default method: corrected RMSE <= 1.05 x the paper's on the same corners (x and y)
+COVERAGE_MIN = 0.99  # share of frames with a finite value, wherever the scene keeps the plates visible
+OOP_LIMIT_MM = 0.05  # out-of-plane scenes, default site config: corrected RMSE per target and axis
 TILT_DELTA_DEG = 0.2
 TILT_LIMIT_MM = 0.01
 PAPER_SLIDE_TEXT = "max <= 0.01"  # METHOD.md §5.1: largest error after compensation
@@ -127,7 +141,7 @@ def _corners_b(seed: int, n_seq: int, n_frames: int) -> dict[str, Any]:
     return corners_bench.part_b(np.random.default_rng(seed), n_seq, n_frames)
 
 
-def _comp(name: str, frames: int, out_of_plane: bool, window_s: float | None) -> dict[str, Any]:
+def _comp(name: str, frames: int, out_of_plane: bool | str | None, window_s: float | None) -> dict[str, Any]:
     r = comp_bench.sim_scenario(name, frames, spread=True, out_of_plane=out_of_plane, out_of_plane_window_s=window_s)
     r["out_of_plane"] = out_of_plane
     r["out_of_plane_window_s"] = window_s
@@ -161,38 +175,120 @@ def _max_diff(
     return worst, mismatch
 
 
-def _summarise(r: EvalResult, ref_seq: int) -> dict[str, Any]:
-    skip = {ref_seq}
-    out: dict[str, Any] = {}
-    for m in ("none",) + METHODS:
-        cx, cy = r.rmse(m, "cor", skip)
-        rx, ry = r.rmse(m, "raw", skip)
-        out[m] = {
-            "rmse_x_mm": cx,
-            "rmse_y_mm": cy,
-            "raw_rmse_x_mm": rx,
-            "raw_rmse_y_mm": ry,
-            "max_abs_mm": r.max_abs(m),
-            "n_nan": r.nan_count(m),
-            "per_target": {k: list(v) for k, v in r.per_target(m).items()},
+def _stats(err: dict[str, list[tuple[float, float]]], n_eval: int) -> dict[str, Any]:
+    """Per target and pooled: RMSE x/y (finite records only) and coverage (finite share of ``n_eval`` frames)."""
+    out: dict[str, Any] = {"per_target": {}}
+    pool: list[tuple[float, float]] = []
+    n_fin = 0
+    for tid in sorted(err):
+        e = np.array(err[tid], dtype=np.float64).reshape(-1, 2)
+        fin = e[np.all(np.isfinite(e), axis=1)]
+        pool += fin.tolist()
+        n_fin += len(fin)
+        rm = np.sqrt(np.mean(fin**2, axis=0)) if len(fin) else np.full(2, np.nan)
+        out["per_target"][tid] = {
+            "rmse_x_mm": float(rm[0]),
+            "rmse_y_mm": float(rm[1]),
+            "max_abs_mm": float(np.abs(fin).max()) if len(fin) else math.nan,
+            "coverage": len(fin) / n_eval if n_eval else math.nan,
+            "n_finite": len(fin),
         }
-        if m != "none":
-            for ax, c, u in (("x", cx, rx), ("y", cy, ry)):
-                out[m][f"reduction_{ax}"] = 1.0 - c / u if u > 0 else math.nan
+    pa = np.array(pool).reshape(-1, 2)
+    rm = np.sqrt(np.mean(pa**2, axis=0)) if len(pa) else np.full(2, np.nan)
+    out.update(
+        rmse_x_mm=float(rm[0]),
+        rmse_y_mm=float(rm[1]),
+        max_abs_mm=float(np.abs(pa).max()) if len(pa) else math.nan,
+        coverage=n_fin / (n_eval * max(len(err), 1)) if n_eval else math.nan,
+    )
     return out
 
 
-def _e2e(name: str, overrides: dict[str, Any], count: int, tilt: bool) -> dict[str, Any]:
-    """One end-to-end run (see the module docstring); with ``tilt`` also the +-0.2 deg re-compensation."""
+def _errors_by_target(
+    results: list[FrameResult], scene: Any, skip: int, method: str, raw: bool = False
+) -> dict[str, list[tuple[float, float]]]:
+    """target -> (error x, error y) mm per frame of ``method`` (NaN kept), frame ``skip`` (the datum) left out."""
+    out: dict[str, list[tuple[float, float]]] = {}
+    for r in results:
+        if r.seq == skip:
+            continue
+        truth = scene.truth(r.seq).displacement_mm
+        for d in r.displacements:
+            if d.role != "measuring" or d.method != method:
+                continue
+            vx, vy = (d.raw_dx_mm, d.raw_dy_mm) if raw else (d.dx_mm, d.dy_mm)
+            out.setdefault(d.target_id, []).append(
+                (vx - float(truth[d.target_id][0]), vy - float(truth[d.target_id][1]))
+            )
+    return out
+
+
+def _flag_share(results: list[FrameResult], skip: int, method: str) -> dict[str, float]:
+    """Share of the measuring targets' finite records of ``method`` with each model bit (what auto estimated)."""
+    from bridgecam.schemas.types import DispFlag
+
+    bits = {"roll": DispFlag.ROLL_ESTIMATED, "t_z": DispFlag.TZ_ESTIMATED, "d_z": DispFlag.DZ_ESTIMATED}
+    n = 0
+    cnt = dict.fromkeys(bits, 0)
+    for r in results:
+        if r.seq == skip:
+            continue
+        for d in r.displacements:
+            if d.role == "measuring" and d.method == method and math.isfinite(d.dx_mm):
+                n += 1
+                for k, b in bits.items():
+                    cnt[k] += int(bool(d.flags & b))
+    return {k: v / n if n else math.nan for k, v in cnt.items()}
+
+
+def _exact_results(scene: Any, site: Any, frames: list[int]) -> list[FrameResult]:
+    """The paper's method (and none) on the exact corners of ``frames`` (no detector noise): the exact floor."""
+    from bridgecam.app.evaluate import with_methods as _wm
+    from bridgecam.compensate.compensator import Compensator
+    from bridgecam.schemas.types import FrameObservations, TargetObservation, TargetStatus
+
+    comp = Compensator(_wm(site, "paper", ["none"]))
+    corners = scene.corners_series_px(frames)
+    out = []
+    for j, i in enumerate(frames):
+        targets = {t: TargetObservation(t, TargetStatus.OK, c[j], np.full((2, 2), 1e-3)) for t, c in corners.items()}
+        out.append(comp.process(FrameObservations(i, scene.t_ns(i), targets)))
+    return out
+
+
+def _e2e(name: str, overrides: dict[str, Any], count: int, tilt: bool, site_seed: int) -> dict[str, Any]:
+    """One end-to-end run (module docstring): the installer's site config, the tracker's own guesses, the default
+    method beside the paper's on the same (detector) corners and on the exact corners; with ``tilt`` also the
+    +-0.2 deg re-compensation."""
     scene = get_scenario(name, **overrides)
-    site = with_methods(scene_site_config(scene), PRIMARY, ["paper", "none"])
+    site = with_methods(installer_site_config(scene, seed=site_seed), PRIMARY, ["paper", "none"])
     frames = subsample(scene.n_frames, count)
     t0 = time.perf_counter()
-    r = evaluate_scene(scene, site, frames, roi=True, keep_observations=tilt)
+    r = evaluate_scene(scene, site, frames, roi=True, keep_observations=True)
     eval_s = time.perf_counter() - t0
+    ref = frames[0]
+    n_eval = len(frames) - 1
+    exact = _exact_results(scene, site, frames)
+    methods = {m: _stats(_errors_by_target(r.results, scene, ref, m), n_eval) for m in ("none",) + METHODS}
+    methods["paper_exact"] = _stats(_errors_by_target(exact, scene, ref, "paper"), n_eval)
+    methods["none_exact"] = _stats(_errors_by_target(exact, scene, ref, "none"), n_eval)
+    for m in METHODS:
+        for ax in ("x", "y"):
+            u = methods["none"][f"rmse_{ax}_mm"]
+            methods[m][f"reduction_{ax}"] = 1.0 - methods[m][f"rmse_{ax}_mm"] / u if u > 0 else math.nan
+    # corner error of the tracker's observations against the exact truth (what the floors differ by)
+    cerr = [
+        o.targets[t].corners_xy_px - scene.truth(o.seq).corners_xy_px[t]
+        for o in r.observations
+        for t in o.targets
+        if o.targets[t].usable
+    ]
+    ce = np.array(cerr).reshape(-1, 2) if cerr else np.full((1, 2), np.nan)
     out: dict[str, Any] = {
         "scenario": name,
         "overrides": overrides,
+        "site": "installer_site_config: approx positions +-30 px (seeded), no search regions",
+        "site_seed": site_seed,
         "scenario_n_frames": scene.n_frames,
         "fps": scene.fps,
         "n_eval_frames": len(frames),
@@ -201,10 +297,14 @@ def _e2e(name: str, overrides: dict[str, Any], count: int, tilt: bool) -> dict[s
         "eval_s": eval_s,
         "s_per_frame": eval_s / len(frames),
         "lost_frames": r.lost_frames,
-        "methods": _summarise(r, frames[0]),
+        "corner_rms_px": [float(v) for v in np.sqrt(np.nanmean(ce**2, axis=0))],
+        "corner_bias_px": [float(v) for v in np.nanmean(ce, axis=0)],
+        "methods": methods,
+        "model_bits": _flag_share(r.results, ref, PRIMARY),
         "exact_uncorrected_rmse_mm_eval_frames": list(uncorrected_rmse_mm(scene, frames[1:])),
-        "exact_uncorrected_rmse_mm_all_frames": list(uncorrected_rmse_mm(scene)),
     }
+    if name in OUTDOOR:  # the scene's calibration is over all its frames
+        out["exact_uncorrected_rmse_mm_all_frames"] = list(uncorrected_rmse_mm(scene))
     if tilt:
         base = _values(r.results)
         alpha = site.camera.tilt_deg
@@ -225,24 +325,41 @@ class Plan:
     corners_a: tuple[int, int]
     corners_b: tuple[int, int]
     comp_frames: int
-    frames: dict[str, int]  # group -> frames per run (outdoor, slide, bridge)
+    frames: dict[str, int]  # group -> frames per run
     seed: int
+    haze: bool = True
+
+
+GROUPS = ("outdoor", "slide", "bridge", "clear", "beyond")
 
 
 def make_plan(args: argparse.Namespace) -> Plan:
     if args.quick:
-        plan = Plan(True, (6, 4), (3, 3), 40, {"outdoor": 8, "slide": 8, "bridge": 8}, args.seed)
+        plan = Plan(True, (6, 4), (3, 3), 40, dict.fromkeys(GROUPS, 8), args.seed)
     else:
-        plan = Plan(False, (24, 6), (10, 4), 200, {"outdoor": 80, "slide": 50, "bridge": 80}, args.seed)
-    for g in ("outdoor", "slide", "bridge"):
+        f = {"outdoor": 30, "slide": 24, "bridge": 30, "clear": 60, "beyond": 30}
+        plan = Plan(False, (24, 6), (10, 4), 200, f, args.seed)
+    if args.long:
+        plan.frames = {g: 4 * v for g, v in plan.frames.items()}
+        plan.comp_frames *= 3
+    for g in GROUPS:
         v = getattr(args, f"frames_{g}")
         if v is not None:
             plan.frames[g] = v
+    plan.haze = not args.no_haze
     return plan
 
 
 def _group(name: str) -> str:
-    return "slide" if name.startswith("slide") else "bridge" if name.startswith("bridge") else "outdoor"
+    if name.startswith("slide"):
+        return "slide"
+    if name.startswith("bridge"):
+        return "bridge"
+    if name in CLEAR:
+        return "clear"
+    if name in BEYOND:
+        return "beyond"
+    return "outdoor"
 
 
 def make_tasks(plan: Plan, parts: set[str], s_per_frame: float) -> list[Task]:
@@ -254,38 +371,17 @@ def make_tasks(plan: Plan, parts: set[str], s_per_frame: float) -> list[Task]:
         tasks.append(Task("corners_b", "b", {"seed": plan.seed + 1, "n_seq": n, "n_frames": f}, 1.5 * n * f))
     if "compensation" in parts:
         for name in COMP_RATIO_ROWS + COMP_ABS_ROWS:
-            oop = name == "out-of-plane"
-            tasks.append(
-                Task(
-                    "comp",
-                    name,
-                    {"name": name, "frames": plan.comp_frames, "out_of_plane": oop, "window_s": 0.0 if oop else None},
-                    0.02 * plan.comp_frames,
-                )
-            )
+            # the site's default [compensation] (out_of_plane = "auto", per frame): what a user gets
+            params = {"name": name, "frames": plan.comp_frames, "out_of_plane": None, "window_s": None}
+            tasks.append(Task("comp", name, params, 0.02 * plan.comp_frames))
     if "e2e" in parts:
-        for name in SLIDE + OUTDOOR + BRIDGE:
+        names = E2E_ROWS + ([f"{n}-haze" for n in OUTDOOR] if plan.haze else [])
+        for k, name in enumerate(names):
             n = plan.frames[_group(name)]
             c = n * s_per_frame * (1.3 if name.startswith("slide") else 1.0)
-            tasks.append(Task("e2e", name, {"name": name, "overrides": {}, "count": n, "tilt": True}, c * 1.1))
-            tasks.append(
-                Task(
-                    "e2e",
-                    f"{name}@still",
-                    {"name": name, "overrides": {"motion_scale": 0.0}, "count": n, "tilt": False},
-                    c,
-                )
-            )
-        for name in OUTDOOR:
-            n = plan.frames["outdoor"]
-            tasks.append(
-                Task(
-                    "e2e",
-                    f"{name}-haze",
-                    {"name": f"{name}-haze", "overrides": {}, "count": n, "tilt": False},
-                    n * s_per_frame,
-                )
-            )
+            tilt = name in SLIDE + OUTDOOR + BRIDGE + CLEAR
+            params = {"name": name, "overrides": {}, "count": n, "tilt": tilt, "site_seed": plan.seed + k}
+            tasks.append(Task("e2e", name, params, c))
     return sorted(tasks, key=lambda t: -t.cost_s)
 
 
@@ -388,10 +484,11 @@ def report_compensation(res: dict[str, Any], checks: list[Check]) -> list[str]:
         f"Frames spread evenly over each whole run, frame 0 first ({', '.join(counts)}). RMSE mm x/y of the "
         "measuring targets vs truth; ratio = corrected radial RMSE / uncorrected radial RMSE.",
         f"Limits: paper <= {PAPER_RATIO_LIMIT:.1%}, full pose <= {FULL_RATIO_LIMIT:.2%} of uncorrected; "
-        f"roll / z-motion / out-of-plane: full pose max |err| <= {FULL_ABS_LIMIT_MM} mm "
-        "(out-of-plane: out_of_plane=True, window 0 s; others out_of_plane=False).",
-        f"{'scenario':14s} {'none x/y':>15s} | {'paper x/y':>17s} {'max':>7s} {'ratio':>8s} {'':4s} | "
-        f"{'full_pose x/y':>19s} {'max':>9s} {'ratio':>9s} {'':4s} {'z rmse':>7s}",
+        f"{', '.join(COMP_ABS_ROWS)}: full pose max |err| <= {FULL_ABS_LIMIT_MM} mm. Every run with the site's "
+        "default [compensation] (weak_components and out_of_plane 'auto', per frame). nan = records without a "
+        "finite value (coverage).",
+        f"{'scenario':17s} {'none x/y':>15s} | {'paper x/y':>17s} {'max':>7s} {'ratio':>8s} {'':4s} | "
+        f"{'full_pose x/y':>19s} {'max':>9s} {'ratio':>9s} {'':4s} {'z rmse':>7s} nan",
     ]
     for name in COMP_RATIO_ROWS + COMP_ABS_ROWS:
         if name not in res:
@@ -417,12 +514,12 @@ def report_compensation(res: dict[str, Any], checks: list[Check]) -> list[str]:
             )
             pp, pfl = "", _pf(okf)
         lines.append(
-            f"{name:14s} {_xy(r['none']['rmse_x_mm'], r['none']['rmse_y_mm'], 3):>15s} | "
+            f"{name:17s} {_xy(r['none']['rmse_x_mm'], r['none']['rmse_y_mm'], 3):>15s} | "
             f"{_xy(r['paper']['rmse_x_mm'], r['paper']['rmse_y_mm'], 5):>17s} {_f(r['paper']['max_mm'], 4):>7s} "
             f"{_pct(pr, 4):>7s}% {pp:4s} | "
             f"{_xy(r['full_pose']['rmse_x_mm'], r['full_pose']['rmse_y_mm'], 6):>19s} "
             f"{_f(r['full_pose']['max_mm'], 6):>9s} {_pct(fr, 5):>8s}% {pfl:4s} "
-            f"{_f(r['full_pose']['rmse_z_mm'], 4):>7s}"
+            f"{_f(r['full_pose']['rmse_z_mm'], 4):>7s} {r['full_pose']['n_nan']}/{r['paper']['n_nan']}"
         )
     return lines
 
@@ -435,159 +532,162 @@ def _frames_note(runs: dict[str, Any], names: list[str]) -> str:
     step = (a["frame_indices"][-1] - a["frame_indices"][0]) / max(a["n_eval_frames"] - 1, 1)
     return (
         f"{a['n_eval_frames']} of {a['scenario_n_frames']} frames per run ({a['fps']:g} fps), every ~{step:.0f}th "
-        f"frame, {a['frame_spacing_s']:.2f} s apart, frame 0 (reference) first; errors over frames 1..N-1"
+        f"frame, {a['frame_spacing_s']:.2f} s apart"
     )
+
+
+def _cov(v: float) -> str:
+    return "-" if not math.isfinite(v) else f"{100 * v:.0f}"
 
 
 def report_e2e(runs: dict[str, Any], checks: list[Check]) -> list[str]:
     lines = ["\n=== 3. End to end: rendered frames -> Tracker -> Compensator (bridgecam.app.evaluate), RMSE mm x/y ==="]
     lines.append(
-        "RMSE over all measuring targets and frames (frame 0 excluded: zero by construction). "
-        "'fp' = full_pose (primary), 'pm' = the paper's method (also_compute), "
-        "'without' = method none (Eq. 2)."
+        "Site configs carry only what an installer knows (installer_site_config: approximate positions off by up to "
+        "+-30 px, seeded; no search regions); the tracker acquires every plate itself and its own corners are the "
+        "guesses of the next frame (the code path of `bridgecam process`). Frame 0 is the datum; errors and coverage "
+        "over frames 1..N-1."
     )
-    lines.append("Frames: outdoor " + _frames_note(runs, OUTDOOR) + ".")
-    lines.append("        slide   " + _frames_note(runs, SLIDE) + ".")
-    lines.append("        bridge  " + _frames_note(runs, BRIDGE) + ".")
-    # ---- Table 1
-    lines.append("\n(3a) Table 1 layout (METHOD.md §5.2): outdoor static runs, no heat haze")
+    lines.append(
+        "'default' = the site's default method (full_pose, weak_components = auto, out_of_plane = auto); "
+        "floors that it does not define: 'pm det' = the paper's method on the same detector corners, 'pm exact' = "
+        "the paper's method on the exact corners (truth projection, no detector noise). cov = share of frames "
+        "with a finite value, %."
+    )
+    for g, names in (("outdoor", OUTDOOR), ("slide", SLIDE), ("bridge", BRIDGE), ("clear", CLEAR), ("beyond", BEYOND)):
+        note = _frames_note(runs, names)
+        if note:
+            lines.append(f"Frames, {g}: {note}.")
+    # ---- per target table
+    lines.append(
+        f"\n(3a) Per target: default beside the paper's floors; ratio = default / pm det (limit {PAPER_FACTOR} "
+        f"pooled over the measuring targets, x and y); coverage >= {COVERAGE_MIN:.0%}"
+    )
     hdr = (
-        f"{'d, L':12s}| {'paper: with':>11s} {'without':>10s} {'red. %':>7s} | {'fp with':>11s} {'pm with':>11s} "
-        f"{'without':>11s} {'(exact)':>11s} {'fp red. %':>11s} {'pm red. %':>11s} lost"
+        f"{'run':19s} {'target':6s} | {'default x/y':>13s} {'cov':>4s} | {'pm det x/y':>13s} {'cov':>4s} | "
+        f"{'pm exact x/y':>13s} | {'ratio x/y':>11s} | {'without x/y':>13s}"
     )
     lines.append(hdr)
-    for (d, L), name in zip(PAPER_UNCORRECTED_RMSE_MM, OUTDOOR):
-        if name not in runs:
-            continue
-        r = runs[name]["methods"]
-        pw, pwo = PAPER_CORRECTED_RMSE_MM[(d, L)], PAPER_UNCORRECTED_RMSE_MM[(d, L)]
-        pred = (1 - pw[0] / pwo[0], 1 - pw[1] / pwo[1])
-        ex = runs[name]["exact_uncorrected_rmse_mm_eval_frames"]
+    names = [n for n in E2E_ROWS + [f"{n}-haze" for n in OUTDOOR] if n in runs]
+    for name in names:
+        m = runs[name]["methods"]
+        d, p, e, u = m[PRIMARY], m["paper"], m["paper_exact"], m["none"]
+        for tid in list(d["per_target"]) + ["all"]:
+            if tid == "all":
+                dt, pt, et, ut = d, p, e, u
+            else:
+                dt, pt = d["per_target"][tid], p["per_target"].get(tid, {})
+                et, ut = e["per_target"].get(tid, {}), u["per_target"].get(tid, {})
+            rx = dt["rmse_x_mm"] / pt.get("rmse_x_mm", math.nan) if pt else math.nan
+            ry = dt["rmse_y_mm"] / pt.get("rmse_y_mm", math.nan) if pt else math.nan
+            lines.append(
+                f"{name if tid in ('all', next(iter(d['per_target']))) else '':19s} {tid:6s} | "
+                f"{_xy(dt['rmse_x_mm'], dt['rmse_y_mm'], 4):>13s} {_cov(dt['coverage']):>4s} | "
+                f"{_xy(pt.get('rmse_x_mm', math.nan), pt.get('rmse_y_mm', math.nan), 4):>13s} "
+                f"{_cov(pt.get('coverage', math.nan)):>4s} | "
+                f"{_xy(et.get('rmse_x_mm', math.nan), et.get('rmse_y_mm', math.nan), 4):>13s} | "
+                f"{_xy(rx, ry, 2):>11s} | {_xy(ut.get('rmse_x_mm', math.nan), ut.get('rmse_y_mm', math.nan), 3):>13s}"
+            )
+        bits = runs[name]["model_bits"]
+        cr = runs[name]["corner_rms_px"]
         lines.append(
-            f"{f'{d} m, {L} m':12s}| {_xy(*pw, 2):>11s} {_xy(*pwo, 2):>10s} "
-            f"{_pct(pred[0], 0):>3s}/{_pct(pred[1], 0):<3s} | "
-            f"{_xy(r['full_pose']['rmse_x_mm'], r['full_pose']['rmse_y_mm']):>11s} "
-            f"{_xy(r['paper']['rmse_x_mm'], r['paper']['rmse_y_mm']):>11s} "
-            f"{_xy(r['none']['rmse_x_mm'], r['none']['rmse_y_mm'], 2):>11s} {_xy(ex[0], ex[1], 2):>11s} "
-            f"{_pct(r['full_pose']['reduction_x']):>5s}/{_pct(r['full_pose']['reduction_y']):<5s} "
-            f"{_pct(r['paper']['reduction_x']):>5s}/{_pct(r['paper']['reduction_y']):<5s} "
-            f"{sum(runs[name]['lost_frames'].values())}"
+            f"{'':19s} {'':6s}   corners vs truth {cr[0]:.4f}/{cr[1]:.4f} px rms; default estimated roll "
+            f"{_pct(bits['roll'], 0)} %, t_z {_pct(bits['t_z'], 0)} %, d_z {_pct(bits['d_z'], 0)} % of records; "
+            f"lost {sum(runs[name]['lost_frames'].values())}"
         )
-    lines.append("    (exact) = uncorrected RMSE from exact projections over the same frames (sampling vs detection).")
-    # ---- slide + bridge
-    lines.append("\n(3b) Slide table (METHOD.md §5.1) and bridge model (§5.3)")
+    # ---- checks
     lines.append(
-        f"{'run':14s}| {'paper':>14s} | {'fp with':>11s} {'fp max':>7s} {'pm with':>11s} {'pm max':>7s} "
-        f"{'without':>12s} {'fp red. %':>11s} {'pm red. %':>11s} lost"
+        f"\n(3b) Requirements: default <= {PAPER_FACTOR} x pm det (pooled, x and y) on every run; coverage >= "
+        f"{COVERAGE_MIN:.0%} for every measuring target of default and pm det (every scene keeps the plates "
+        f"visible); out-of-plane runs: default <= {OOP_LIMIT_MM} mm per target and axis; outdoor without haze: "
+        f"reduction >= {REDUCTION_MIN:.0%} (x and y)"
     )
-    for name in SLIDE + BRIDGE:
-        if name not in runs:
-            continue
-        r = runs[name]["methods"]
-        ptxt = PAPER_SLIDE_TEXT if name in SLIDE else _xy(*PAPER_BRIDGE_RMSE_MM, 2) + " LDV"
-        lines.append(
-            f"{name:14s}| {ptxt:>14s} | {_xy(r['full_pose']['rmse_x_mm'], r['full_pose']['rmse_y_mm']):>11s} "
-            f"{_f(r['full_pose']['max_abs_mm']):>7s} {_xy(r['paper']['rmse_x_mm'], r['paper']['rmse_y_mm']):>11s} "
-            f"{_f(r['paper']['max_abs_mm']):>7s} {_xy(r['none']['rmse_x_mm'], r['none']['rmse_y_mm'], 2):>12s} "
-            f"{_pct(r['full_pose']['reduction_x']):>5s}/{_pct(r['full_pose']['reduction_y']):<5s} "
-            f"{_pct(r['paper']['reduction_x']):>5s}/{_pct(r['paper']['reduction_y']):<5s} "
-            f"{sum(runs[name]['lost_frames'].values())}"
+    lines.append(
+        f"{'run':19s} {'default/pm x/y':>15s} {'':4s} | {'min cov d/pm':>12s} {'':4s} | {'oop max':>8s} {'':4s} | "
+        f"{'red. x/y %':>11s} {'':4s}"
+    )
+    for name in names:
+        m = runs[name]["methods"]
+        d, p = m[PRIMARY], m["paper"]
+        q = (d["rmse_x_mm"] / p["rmse_x_mm"], d["rmse_y_mm"] / p["rmse_y_mm"])
+        okq = all(v <= PAPER_FACTOR for v in q)
+        checks.append(_check("e2e", f"{name} default / paper (max of x, y)", max(q), f"<= {PAPER_FACTOR}", okq))
+        covs = [t["coverage"] for mm in (d, p) for t in mm["per_target"].values()]
+        cmin_d = min(t["coverage"] for t in d["per_target"].values())
+        cmin_p = min(t["coverage"] for t in p["per_target"].values())
+        okc = min(covs) >= COVERAGE_MIN
+        checks.append(
+            _check("e2e", f"{name} coverage (min over targets, methods)", min(covs), f">= {COVERAGE_MIN}", okc)
         )
-    lines.append(
-        "    reduction is meaningless on an axis the run does not move (uncorrected ~0.01 mm, at the noise floor)."
-    )
-    # ---- requirement checks
-    lines.append(
-        f"\n(3c) Requirements. uncorr = measured uncorrected / paper's 'without' (within +-{UNCORR_TOL:.0%}); "
-        f"reduction >= {REDUCTION_MIN:.0%} (outdoor, both axes); floor = corrected / still-camera corrected "
-        f"(<= {FLOOR_FACTOR}, both axes)"
-    )
-    lines.append(
-        f"{'run':14s} {'uncorr x/y':>11s} {'':4s} | {'fp red.':7s} {'pm red.':7s} | "
-        f"{'fp still x/y':>13s} {'fp floor x/y':>12s} {'':4s} | {'pm still x/y':>13s} {'pm floor x/y':>12s}"
-    )
-    for name in SLIDE + OUTDOOR + BRIDGE:
-        if name not in runs:
-            continue
-        r = runs[name]["methods"]
-        cells = [f"{name:14s}"]
+        cells = [f"{name:19s} {_xy(*q, 2):>15s} {_pf(okq):4s} | {_cov(cmin_d):>5s}/{_cov(cmin_p):<6s} {_pf(okc):4s} |"]
+        if name in OUT_OF_PLANE:
+            worst = max(max(t["rmse_x_mm"], t["rmse_y_mm"]) for t in d["per_target"].values())
+            oko = worst <= OOP_LIMIT_MM
+            checks.append(
+                _check("e2e", f"{name} default max RMSE per target/axis mm", worst, f"<= {OOP_LIMIT_MM}", oko)
+            )
+            cells.append(f"{_f(worst, 4):>8s} {_pf(oko):4s} |")
+        else:
+            cells.append(f"{'':8s} {'':4s} |")
         if name in OUTDOOR:
-            key = tuple(int(v) for v in name.split("-")[1:3])
-            pwo = PAPER_UNCORRECTED_RMSE_MM[key]  # type: ignore[index]
-            q = (r["none"]["rmse_x_mm"] / pwo[0], r["none"]["rmse_y_mm"] / pwo[1])
+            red = min(d["reduction_x"], d["reduction_y"])
+            okr = red >= REDUCTION_MIN
+            checks.append(_check("e2e", f"{name} default reduction (min of x, y)", red, f">= {REDUCTION_MIN}", okr))
+            cells.append(f"{_pct(d['reduction_x'])}/{_pct(d['reduction_y']):>5s} {_pf(okr):4s}")
+        lines.append(" ".join(cells).rstrip(" |"))
+    # ---- the scene's calibration
+    outd = [n for n in OUTDOOR if n in runs]
+    if outd:
+        lines.append(
+            "\n(3c) Scene calibration, not a result: the outdoor scenes' camera motion is sized so that the "
+            "uncorrected RMSE from the exact projection over all its frames matches the paper's 'without' column "
+            f"(METHOD.md §5.2, Table 1; checked within +-{UNCORR_TOL:.0%}). Beside: the evaluated frames' exact and "
+            "detected uncorrected RMSE (sampling vs detection). The paper's 'with compensation' column is for "
+            "reference only (a real site, haze included)."
+        )
+        lines.append(
+            f"{'d, L':12s}| {'paper with':>10s} {'without':>10s} | {'scene all':>11s} {'ratio x/y':>10s} {'':4s} | "
+            f"{'eval exact':>11s} {'detected':>11s} {'det/exact':>11s}"
+        )
+        for (dd, L), name in zip(PAPER_UNCORRECTED_RMSE_MM, OUTDOOR):
+            if name not in runs:
+                continue
+            u = runs[name]["methods"]["none"]
+            pw, pwo = PAPER_CORRECTED_RMSE_MM[(dd, L)], PAPER_UNCORRECTED_RMSE_MM[(dd, L)]
+            ex_all = runs[name]["exact_uncorrected_rmse_mm_all_frames"]
+            ex = runs[name]["exact_uncorrected_rmse_mm_eval_frames"]
+            q = (ex_all[0] / pwo[0], ex_all[1] / pwo[1])
             ok = all(abs(v - 1) <= UNCORR_TOL for v in q)
             checks.append(
                 _check(
-                    "e2e",
-                    f"{name} uncorrected / paper (x, y)",
+                    "calibration",
+                    f"{name} scene uncorrected / paper 'without'",
                     max(q, key=lambda v: abs(v - 1)),
                     f"1 +- {UNCORR_TOL}",
                     ok,
                 )
             )
-            cells.append(f"{_xy(*q, 2):>11s} {_pf(ok):4s} |")
-            for m in METHODS:
-                red = min(r[m]["reduction_x"], r[m]["reduction_y"])
-                okr = red >= REDUCTION_MIN
-                checks.append(_check("e2e", f"{name} {m} reduction (min of x, y)", red, f">= {REDUCTION_MIN}", okr))
-                cells.append(f"{_pf(okr):7s}")
-            cells.append("|")
-        else:
-            cells.append(f"{'':11s} {'':4s} | {'':7s} {'':7s} |")
-        still = runs.get(f"{name}@still")
-        for m in METHODS:
-            if still is None:
-                cells.append(f"{'-':>13s} {'-':>12s} {'':4s} |")
-                continue
-            s = still["methods"][m]
-            f = (r[m]["rmse_x_mm"] / s["rmse_x_mm"], r[m]["rmse_y_mm"] / s["rmse_y_mm"])
-            ok = all(v <= FLOOR_FACTOR for v in f)
-            checks.append(
-                _check("e2e", f"{name} {m} corrected / still (max of x, y)", max(f), f"<= {FLOOR_FACTOR}", ok)
-            )
-            cells.append(f"{_xy(s['rmse_x_mm'], s['rmse_y_mm'], 4):>13s} {_xy(*f, 2):>12s} {_pf(ok):4s} |")
-        lines.append(" ".join(cells).rstrip(" |"))
-    # ---- haze
-    haze = [n for n in OUTDOOR if f"{n}-haze" in runs]
-    if haze:
-        lines.append(
-            "\n(3d) Outdoor runs with heat haze (DEFAULT_HAZE: 0.1 px rms at 50 m, ~sqrt(distance), 0.15 s), "
-            "beside the paper's 'with compensation' column"
-        )
-        lines.append(
-            f"{'d, L':12s}| {'paper with':>10s} | {'fp with':>11s} {'pm with':>11s} {'without':>11s} "
-            f"{'fp red. %':>11s} {'pm red. %':>11s} {'fp/paper':>9s} lost"
-        )
-        for (d, L), name in zip(PAPER_UNCORRECTED_RMSE_MM, OUTDOOR):
-            if name not in haze:
-                continue
-            r = runs[f"{name}-haze"]["methods"]
-            pw = PAPER_CORRECTED_RMSE_MM[(d, L)]
+            qd = (u["rmse_x_mm"] / ex[0], u["rmse_y_mm"] / ex[1])
             lines.append(
-                f"{f'{d} m, {L} m':12s}| {_xy(*pw, 2):>10s} | "
-                f"{_xy(r['full_pose']['rmse_x_mm'], r['full_pose']['rmse_y_mm']):>11s} "
-                f"{_xy(r['paper']['rmse_x_mm'], r['paper']['rmse_y_mm']):>11s} "
-                f"{_xy(r['none']['rmse_x_mm'], r['none']['rmse_y_mm'], 2):>11s} "
-                f"{_pct(r['full_pose']['reduction_x']):>5s}/{_pct(r['full_pose']['reduction_y']):<5s} "
-                f"{_pct(r['paper']['reduction_x']):>5s}/{_pct(r['paper']['reduction_y']):<5s} "
-                f"{_xy(r['full_pose']['rmse_x_mm'] / pw[0], r['full_pose']['rmse_y_mm'] / pw[1], 2):>9s} "
-                f"{sum(runs[f'{name}-haze']['lost_frames'].values())}"
+                f"{f'{dd} m, {L} m':12s}| {_xy(*pw, 2):>10s} {_xy(*pwo, 2):>10s} | {_xy(ex_all[0], ex_all[1], 2):>11s} "
+                f"{_xy(*q, 2):>10s} {_pf(ok):4s} | {_xy(ex[0], ex[1], 2):>11s} {_xy(u['rmse_x_mm'], u['rmse_y_mm'], 2):>11s} "
+                f"{_xy(*qd, 3):>11s}"
             )
     # ---- tilt
-    tilt = [n for n in SLIDE + OUTDOOR + BRIDGE if n in runs and "tilt" in runs[n]]
+    tilt = [n for n in names if "tilt" in runs[n]]
     if tilt:
         lines.append(
-            f"\n(3e) Tilt sensitivity: the kept observations re-compensated with the configured tilt alpha "
+            f"\n(3d) Tilt sensitivity: the kept observations re-compensated with the configured tilt alpha "
             f"+-{TILT_DELTA_DEG} deg (no re-rendering); max |change| of any corrected dx/dy, mm "
             f"(limit {TILT_LIMIT_MM} mm)"
         )
         lines.append(
-            f"{'run':14s} {'alpha':>5s} | {'fp -0.2':>8s} {'fp +0.2':>8s} {'':4s} | {'pm -0.2':>8s} "
+            f"{'run':19s} {'alpha':>5s} | {'def -0.2':>8s} {'def +0.2':>8s} {'':4s} | {'pm -0.2':>8s} "
             f"{'pm +0.2':>8s} {'':4s} | recompute"
         )
         for name in tilt:
             t = runs[name]["tilt"]
-            cells = [f"{name:14s} {t['alpha_deg']:5.2f} |"]
+            cells = [f"{name:19s} {t['alpha_deg']:5.2f} |"]
             for m in METHODS:
                 vals = [t[f"{dd:+.1f}"][m]["max_diff_mm"] for dd in (-TILT_DELTA_DEG, TILT_DELTA_DEG)]
                 mism = sum(t[f"{dd:+.1f}"][m]["nan_mismatch"] for dd in (-TILT_DELTA_DEG, TILT_DELTA_DEG))
@@ -610,9 +710,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only", default="corners,compensation,e2e", help="comma list of parts to run")
     ap.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
     ap.add_argument("--seed", type=int, default=2024, help="seed of the corner benchmark")
-    ap.add_argument("--frames-outdoor", type=int, default=None, help="frames per outdoor run (default 80; quick 8)")
-    ap.add_argument("--frames-slide", type=int, default=None, help="frames per slide-table run (default 50; quick 8)")
-    ap.add_argument("--frames-bridge", type=int, default=None, help="frames per bridge-model run (default 80; quick 8)")
+    ap.add_argument("--long", action="store_true", help="4x the frames per run (and 3x the compensation frames)")
+    ap.add_argument("--no-haze", action="store_true", help="leave out the outdoor runs with heat haze")
+    for g, dflt in (("outdoor", 30), ("slide", 24), ("bridge", 30), ("clear", 60), ("beyond", 30)):
+        ap.add_argument(f"--frames-{g}", type=int, default=None, help=f"frames per {g} run (default {dflt}; quick 8)")
     ap.add_argument("--out", default=str(OUT))
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
@@ -682,7 +783,9 @@ def main(argv: list[str] | None = None) -> int:
             "full_pose_abs_mm": FULL_ABS_LIMIT_MM,
             "uncorrected_tolerance": UNCORR_TOL,
             "reduction_min": REDUCTION_MIN,
-            "floor_factor": FLOOR_FACTOR,
+            "paper_factor": PAPER_FACTOR,
+            "coverage_min": COVERAGE_MIN,
+            "out_of_plane_limit_mm": OOP_LIMIT_MM,
             "tilt_delta_deg": TILT_DELTA_DEG,
             "tilt_limit_mm": TILT_LIMIT_MM,
         },
@@ -699,7 +802,7 @@ def main(argv: list[str] | None = None) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=1, default=float))
     print(f"wrote {out}")
-    return 0
+    return 1 if n_fail else 0
 
 
 if __name__ == "__main__":

@@ -49,14 +49,19 @@ DEFAULT_SCENARIOS = [
     "both-sides",
     "three-refs",
     "two-span",
+    "clear-two-ref",
+    "out-of-plane-roll",
 ]
 METHODS = ["none", "paper", "full_pose"]
 
 
 def _with_methods(
-    site: SiteConfig, out_of_plane: bool = True, out_of_plane_window_s: float | None = None
+    site: SiteConfig, out_of_plane: bool | str | None = None, out_of_plane_window_s: float | None = None
 ) -> SiteConfig:
-    extra: dict[str, object] = {"out_of_plane": out_of_plane}
+    """full_pose with paper and none beside; ``out_of_plane`` / the window None keep the site's (default) values."""
+    extra: dict[str, object] = {}
+    if out_of_plane is not None:
+        extra["out_of_plane"] = out_of_plane
     if out_of_plane_window_s is not None:
         extra["out_of_plane_window_s"] = out_of_plane_window_s
     return with_methods(site, "full_pose", ["paper", "none"], **extra)
@@ -67,13 +72,13 @@ def run_series(
     corners: dict[str, np.ndarray],
     truth_mm: dict[str, np.ndarray],
     sigma_px: float = 1e-3,
-    out_of_plane: bool = True,
+    out_of_plane: bool | str | None = None,
     out_of_plane_window_s: float | None = None,
     t_ns: np.ndarray | None = None,
 ) -> dict[str, Any]:
     """Feed exact corners ``(F, 2, 2)`` per target through a Compensator; error statistics per method.
 
-    ``out_of_plane`` / ``out_of_plane_window_s`` set the full-pose out-of-plane option (window None: the site's);
+    ``out_of_plane`` / ``out_of_plane_window_s`` set the full-pose out-of-plane option (None: the site's default);
     ``t_ns`` are the frames' capture times (default: the frame index, in ns).
     """
     comp = Compensator(_with_methods(site, out_of_plane, out_of_plane_window_s))
@@ -121,7 +126,7 @@ def sim_scenario(
     name: str,
     frames: int,
     spread: bool = False,
-    out_of_plane: bool = True,
+    out_of_plane: bool | str | None = None,
     out_of_plane_window_s: float | None = None,
 ) -> dict[str, Any]:
     """Model error of scenario ``name`` from exact corners (:func:`run_series`).

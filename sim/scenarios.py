@@ -493,6 +493,115 @@ def two_span(
     )
 
 
+def clear_two_ref(
+    *,
+    n_frames: int = 900,
+    fps: float = 90.0,
+    seed: int = 11,
+    depths_m: Sequence[float] = (80.0, 90.0, 100.0, 110.0, 120.0),
+    lateral_m: float | Sequence[float] = (1.5, -1.5, 1.5, -1.5, 1.5),
+    height_m: float = 0.5,
+    pitch_rms_rad: float = 40e-6,
+    motion_scale: float = 1.0,
+    haze: bool | HazeModel | None = False,
+    **kw: Any,
+) -> Scene:
+    """A clear outdoor site with two references (issue 8's table): five plates ``depths_m`` away, ``lateral_m`` to the
+    side of (one value or one per plate; default alternately +-1.5 m, so the plates are not on one line) and
+    ``height_m`` below the optical axis, references first and last; no heat haze;
+    the camera's pitch drifts and passing cars shake it (rotations about a tripod foot 1 m below the camera, small
+    yaw and roll). The paper's 135 mm camera, tilt 5.1 deg right."""
+    spec = CameraSpec()
+    rng = np.random.default_rng(seed)
+    ids = [f"T{k + 1}" for k in range(len(depths_m))]
+    roles = ["reference"] + ["measuring"] * (len(ids) - 2) + ["reference"]
+    lat = np.broadcast_to(np.asarray(lateral_m, dtype=np.float64), (len(ids),))
+    targets = [SimTarget(i, r, np.array([x, height_m, z])) for i, r, x, z in zip(ids, roles, lat, depths_m)]
+    pitch = 0.7 * slow_drift(n_frames, fps, rng)[:, 0] + 0.5 * traffic_bursts(n_frames, fps, rng)[:, 0]
+    yaw = 0.3 * slow_drift(n_frames, fps, rng)[:, 0] + 0.3 * traffic_bursts(n_frames, fps, rng)[:, 0]
+    rollz = 0.1 * traffic_bursts(n_frames, fps, rng)[:, 0]
+    rot = np.column_stack([pitch, yaw, rollz]) * pitch_rms_rad * motion_scale
+    rot -= rot[0]
+    motion = CameraMotionSeries(rot, np.zeros((n_frames, 3))).about_pivot(np.array([0.0, 1.0, 0.0]))
+    return Scene(
+        camera=spec.model(),
+        fps=fps,
+        n_frames=n_frames,
+        targets=targets,
+        camera_motion=motion,
+        haze=_haze(haze),
+        seed=seed,
+        name="clear-two-ref",
+        camera_spec=spec,
+        units=[UnitSpec("U1", (ids[0], ids[-1]), tuple(ids[1:-1]))],
+        description=clear_two_ref.__doc__ or "",
+        **kw,
+    )
+
+
+def out_of_plane_roll(
+    *,
+    n_frames: int = 600,
+    fps: float = 30.0,
+    seed: int = 12,
+    depths_m: Sequence[float] = (20.0, 25.0, 30.0, 35.0, 40.0),
+    roll_deg: float = 0.08,
+    tz_amplitude_m: float = 0.040,
+    target_z_amplitude_m: float = 0.060,
+    target_z_hz: float = 0.3,
+    motion_scale: float = 1.0,
+    haze: bool | HazeModel | None = False,
+    **kw: Any,
+) -> Scene:
+    """Issue 8's out-of-plane scene: camera roll ``roll_deg``, camera motion along the optical axis
+    +-``tz_amplitude_m``, measuring targets moving +-``target_z_amplitude_m`` along the bridge at ``target_z_hz``
+    (two references, ``depths_m``), plus a little pitch/yaw; a 50 mm lens so that the near plates fit."""
+    spec = CameraSpec(focal_length_mm=50.0)
+    cam = spec.model()
+    rng = np.random.default_rng(seed)
+    ids = [f"T{k + 1}" for k in range(len(depths_m))]
+    roles = ["reference"] + ["measuring"] * (len(ids) - 2) + ["reference"]
+    W, H = spec.width_px, spec.height_px
+    n = len(ids)
+    xs = np.linspace(0.40, 0.08, n) * W + (W - 1) / 2.0
+    ys = np.linspace(0.25, 0.08, n) * H + (H - 1) / 2.0
+    pts = cam.back_project(np.column_stack([xs, ys]), np.asarray(depths_m, dtype=np.float64))
+    targets = [SimTarget(i, r, p) for i, r, p in zip(ids, roles, pts)]
+    t = np.arange(n_frames) / fps
+    rot = np.zeros((n_frames, 3))
+    rot[:, 2] = np.deg2rad(roll_deg) * np.sin(2 * np.pi * 0.11 * t)
+    rot[:, 0] = 50e-6 * band_noise(n_frames, fps, 0.05, 2.0, rng)[:, 0]
+    rot[:, 1] = 50e-6 * band_noise(n_frames, fps, 0.05, 2.0, rng)[:, 0]
+    tr = np.zeros((n_frames, 3))
+    tr[:, 2] = tz_amplitude_m * np.sin(2 * np.pi * 0.07 * t)
+    rot = (rot - rot[0]) * motion_scale
+    tr *= motion_scale
+    tm = {}
+    for k, tid in enumerate(ids):
+        if roles[k] != "measuring":
+            continue
+        m = np.zeros((n_frames, 3))
+        m[:, 2] = target_z_amplitude_m * np.sin(2 * np.pi * target_z_hz * t + k)
+        m[:, 0] = 1e-3 * np.sin(2 * np.pi * 0.2 * t + 2 * k)
+        m[:, 1] = 2e-3 * np.sin(2 * np.pi * 0.15 * t + k)
+        tm[tid] = m - m[0]
+    return Scene(
+        camera=cam,
+        fps=fps,
+        n_frames=n_frames,
+        targets=targets,
+        camera_motion=CameraMotionSeries(rot, tr),
+        target_motion=tm,
+        haze=_haze(haze),
+        seed=seed,
+        name="out-of-plane-roll",
+        camera_spec=spec,
+        units=[UnitSpec("U1", (ids[0], ids[-1]), tuple(ids[1:-1]))],
+        description=out_of_plane_roll.__doc__ or "",
+        **kw,
+    )
+
+
 def _outdoor_factory(d: int, L: int, haze: bool = False) -> Callable[..., Scene]:
     def make(**kw: Any) -> Scene:
         kw.setdefault("haze", haze)
@@ -528,6 +637,8 @@ SCENARIOS: dict[str, Callable[..., Scene]] = {
     "three-refs": three_refs,
     "two-span": two_span,
     "conventional": conventional,
+    "clear-two-ref": clear_two_ref,
+    "out-of-plane-roll": out_of_plane_roll,
 }
 """Scenario name -> factory; every factory takes keyword overrides only."""
 
@@ -577,20 +688,33 @@ def uncorrected_rmse_mm(scene: Scene, frames: Sequence[int] | range | None = Non
 
 # ---------------------------------------------------------------------------------------------- site config
 def scene_site_config(
-    scene: Scene, bridge: str = "sim", method: str = "full_pose", margin_px: int | None = None
+    scene: Scene,
+    bridge: str = "sim",
+    method: str = "full_pose",
+    margin_px: int | None = None,
+    *,
+    approx_error_px: float = 0.0,
+    search_regions: bool = True,
+    seed: int | None = None,
 ) -> SiteConfig:
     """A site configuration matching ``scene``: camera, targets (approx position from frame 0, distance), units.
 
     ``search_region_px`` is the plate's bounding box in frame 0 grown by ``margin_px`` (default: 40 px or half
-    the plate width, whichever is larger) and clipped to the image.
+    the plate width, whichever is larger) and clipped to the image; ``search_regions=False`` leaves it out.
+    ``approx_error_px`` > 0 moves each approximate position by a seeded random offset, uniform in
+    ``[-approx_error_px, approx_error_px]`` per axis (``seed``, default the scene's): what an installer knows.
+    See :func:`installer_site_config`.
     """
     spec = scene.camera_spec
     W, H = spec.width_px, spec.height_px
     truth = scene.truth(0)
     boards = {scene.targets[k].id: b for k, b in zip(scene.board_order(), scene.boards(0))}
+    rng = np.random.default_rng([scene.seed if seed is None else seed, 30])
     targets = []
     for t in scene.targets:
         c = truth.corners_xy_px[t.id].mean(axis=0)
+        if approx_error_px > 0:
+            c = c + rng.uniform(-approx_error_px, approx_error_px, 2)
         poly = boards[t.id].plate_polygon_px()
         width = float(poly[:, 0].max() - poly[:, 0].min())
         m = max(40, int(0.5 * width)) if margin_px is None else margin_px
@@ -598,16 +722,16 @@ def scene_site_config(
         y0 = int(max(0, math.floor(poly[:, 1].min() - m)))
         x1 = int(min(W, math.ceil(poly[:, 0].max() + m)))
         y1 = int(min(H, math.ceil(poly[:, 1].max() + m)))
-        targets.append(
-            {
-                "id": t.id,
-                "role": t.role,
-                "pattern": {"cols": 3, "rows": 2, "square_mm": scene.square_mm},
-                "approx_xy_px": [float(c[0]), float(c[1])],
-                "search_region_px": [x0, y0, x1 - x0, y1 - y0],
-                "distance_m": float(np.linalg.norm(t.center_world_m)),
-            }
-        )
+        entry: dict[str, object] = {
+            "id": t.id,
+            "role": t.role,
+            "pattern": {"cols": 3, "rows": 2, "square_mm": scene.square_mm},
+            "approx_xy_px": [float(c[0]), float(c[1])],
+            "distance_m": float(np.linalg.norm(t.center_world_m)),
+        }
+        if search_regions:
+            entry["search_region_px"] = [x0, y0, x1 - x0, y1 - y0]
+        targets.append(entry)
     data: dict[str, object] = {
         "bridge": bridge,
         "camera": {
@@ -626,3 +750,18 @@ def scene_site_config(
         "compensation": {"method": method},
     }
     return parse_site(data, origin=f"<scene {scene.name}>")
+
+
+INSTALLER_APPROX_ERROR_PX = 30.0
+"""How far an installer's approximate target positions may be off (px, per axis)."""
+
+
+def installer_site_config(
+    scene: Scene, seed: int | None = None, method: str = "full_pose", approx_error_px: float = INSTALLER_APPROX_ERROR_PX
+) -> SiteConfig:
+    """A site configuration carrying only what an installer knows: the camera, the plates' distances, layout and
+    roles, and approximate positions off by up to +-``approx_error_px`` (seeded random offsets); no search regions.
+
+    The tracker must then find every plate itself, as on a real site (``bridgecam process``).
+    """
+    return scene_site_config(scene, method=method, approx_error_px=approx_error_px, search_regions=False, seed=seed)
