@@ -19,7 +19,8 @@ def test_weak_test_holds_pure_noise_and_estimates_a_real_varying_signal() -> Non
     rng = np.random.default_rng(0)
     noise, signal = WeakTest(100), WeakTest(100)
     held = [noise.update(float(v), 1.0, 1.0) for v in rng.normal(0.0, 1.0, 400) + 1.5]  # + a datum-like offset
-    est = [signal.update(float(v), 1.0, 1.0) for v in rng.normal(0.0, 1.0, 400) + 3.0 * np.sin(np.arange(400) / 9)]
+    # a motion whose mean square (8) is 4x the error variance of estimating it (frame 1 + datum 1)
+    est = [signal.update(float(v), 1.0, 1.0) for v in rng.normal(0.0, 1.0, 400) + 4.0 * np.sin(np.arange(400) / 9)]
     assert sum(held) < 8 and sum(est[50:]) > 340
 
 

@@ -19,9 +19,13 @@ The datum's own noise puts one constant offset ``delta`` (variance ``var_datum``
 ``theta_hat``. That offset is noise of the *estimated* model only (holding ``theta`` at the datum's value does not
 see it), so it must not count as signal. :class:`WeakTest` therefore estimates ``theta`` in a frame when
 
-* its variation over the last ``window_frames`` frames (at least :data:`MIN_FRAMES`) exceeds the break-even
-  with a margin for the scatter of a sample variance: ``var_w(theta_hat) > 2 var_frame (1 + 3 sqrt(2 / m))`` (a
-  real, changing motion); or
+* its variation over the last ``m`` of ``window_frames`` frames exceeds the break-even, tested as a chi-square
+  at tail probability :data:`VARIATION_P` so that it is valid from :data:`MIN_FRAMES` = 3 frames on:
+  ``sum_w (theta_hat - mean_w)^2 / (2 var_frame + var_datum) > chi2_isf(VARIATION_P, m - 1)`` (a real, changing
+  motion; ``2 var_frame + var_datum`` is the window variance at break-even, where the motion's own variance equals
+  the error variance of estimating it, frame noise plus the datum's). A strong real motion (a plate moving tens of
+  mm along the bridge) is so detected within a few frames, which is what "without lag" needs; pure noise passes
+  with probability :data:`VARIATION_P` per frame; or
 * its mean over the window is beyond what the datum's noise explains: ``mean_w^2 > burst_z^2 (var_datum +
   var_frame / m)`` (a real, lasting offset, e.g. a knocked tripod); or
 * this frame departs from the window mean by more than ``burst_z`` frame sigmas (a sudden real motion).
@@ -32,9 +36,11 @@ Otherwise ``theta`` is held at 0, the paper's assumption.
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.stats import chi2 as _chi2
 
 F64 = NDArray[np.float64]
 
@@ -42,8 +48,16 @@ BREAK_EVEN_Z2 = 2.0
 """Mean ``z^2`` above which estimating a quantity beats holding it at 0 (module docstring)."""
 
 
-MIN_FRAMES = 20
+MIN_FRAMES = 3
 """Frames before the variation test can decide (until then only an offset or a sudden frame beyond ``burst_z``)."""
+
+VARIATION_P = 1e-3
+"""Tail probability of the chi-square variation test (false estimation rate per frame on pure noise)."""
+
+
+@lru_cache(maxsize=4096)
+def _chi2_isf(p: float, dof: int) -> float:
+    return float(_chi2.isf(p, dof))
 
 
 class WeakTest:
@@ -80,9 +94,9 @@ class WeakTest:
         v = self.values[: self.count]
         vf = float(self.var_frame[: self.count].mean())
         mean = float(v.mean())
-        # the sample variance of m values scatters by sqrt(2 / m): a margin of 3 of those keeps noise held
-        varying = self.count >= MIN_FRAMES and float(v.var()) > BREAK_EVEN_Z2 * vf * (
-            1.0 + 3.0 * math.sqrt(2.0 / self.count)
+        m = self.count
+        varying = m >= MIN_FRAMES and float(v.var()) * m > (2.0 * vf + max(var_datum, 0.0)) * _chi2_isf(
+            VARIATION_P, m - 1
         )
         offset = mean * mean > self.burst_z2 * (max(var_datum, 0.0) + vf / self.count)
         sudden = (value - mean) ** 2 > self.burst_z2 * var_frame
