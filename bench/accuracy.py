@@ -337,7 +337,7 @@ def make_plan(args: argparse.Namespace) -> Plan:
     if args.quick:
         plan = Plan(True, (6, 4), (3, 3), 40, dict.fromkeys(GROUPS, 8), args.seed)
     else:
-        f = {"outdoor": 30, "slide": 24, "bridge": 30, "clear": 60, "beyond": 30}
+        f = {"outdoor": 16, "slide": 12, "bridge": 16, "clear": 40, "beyond": 20}
         plan = Plan(False, (24, 6), (10, 4), 200, f, args.seed)
     if args.long:
         plan.frames = {g: 4 * v for g, v in plan.frames.items()}
@@ -712,7 +712,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=2024, help="seed of the corner benchmark")
     ap.add_argument("--long", action="store_true", help="4x the frames per run (and 3x the compensation frames)")
     ap.add_argument("--no-haze", action="store_true", help="leave out the outdoor runs with heat haze")
-    for g, dflt in (("outdoor", 30), ("slide", 24), ("bridge", 30), ("clear", 60), ("beyond", 30)):
+    for g, dflt in (("outdoor", 16), ("slide", 12), ("bridge", 16), ("clear", 40), ("beyond", 20)):
         ap.add_argument(f"--frames-{g}", type=int, default=None, help=f"frames per {g} run (default {dflt}; quick 8)")
     ap.add_argument("--out", default=str(OUT))
     args = ap.parse_args(argv)
