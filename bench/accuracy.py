@@ -272,6 +272,10 @@ def _e2e(name: str, overrides: dict[str, Any], count: int, tilt: bool, site_seed
     methods = {m: _stats(_errors_by_target(r.results, scene, ref, m), n_eval) for m in ("none",) + METHODS}
     methods["paper_exact"] = _stats(_errors_by_target(exact, scene, ref, "paper"), n_eval)
     methods["none_exact"] = _stats(_errors_by_target(exact, scene, ref, "none"), n_eval)
+    if name in BEYOND:  # the full pose's per-frame information limit on the same corners (everything estimated)
+        six = with_methods(site, PRIMARY, [], weak_components="estimate", out_of_plane=True, out_of_plane_window_s=0.0)
+        again = recompensate(r.observations, six, scene).results
+        methods["six_dof_per_frame"] = _stats(_errors_by_target(again, scene, ref, PRIMARY), n_eval)
     for m in METHODS:
         for ax in ("x", "y"):
             u = methods["none"][f"rmse_{ax}_mm"]
@@ -337,7 +341,7 @@ def make_plan(args: argparse.Namespace) -> Plan:
     if args.quick:
         plan = Plan(True, (6, 4), (3, 3), 40, dict.fromkeys(GROUPS, 8), args.seed)
     else:
-        f = {"outdoor": 16, "slide": 12, "bridge": 16, "clear": 40, "beyond": 20}
+        f = {"outdoor": 16, "slide": 12, "bridge": 16, "clear": 60, "beyond": 40}
         plan = Plan(False, (24, 6), (10, 4), 200, f, args.seed)
     if args.long:
         plan.frames = {g: 4 * v for g, v in plan.frames.items()}
@@ -480,46 +484,48 @@ def report_compensation(res: dict[str, Any], checks: list[Check]) -> list[str]:
     pairs = sorted({(r["scenario_n_frames"], r["n_frames"]) for r in res.values()})
     counts = [f"{n} of {total}" for total, n in pairs]
     lines = [
-        "\n=== 2. Compensation model error (exact corners, no noise; bench/compensation.py) ===",
+        "\n=== 2. Compensation model error (exact corners, reported sigma 1e-3 px; bench/compensation.py) ===",
         f"Frames spread evenly over each whole run, frame 0 first ({', '.join(counts)}). RMSE mm x/y of the "
         "measuring targets vs truth; ratio = corrected radial RMSE / uncorrected radial RMSE.",
-        f"Limits: paper <= {PAPER_RATIO_LIMIT:.1%}, full pose <= {FULL_RATIO_LIMIT:.2%} of uncorrected; "
-        f"{', '.join(COMP_ABS_ROWS)}: full pose max |err| <= {FULL_ABS_LIMIT_MM} mm. Every run with the site's "
-        "default [compensation] (weak_components and out_of_plane 'auto', per frame). nan = records without a "
-        "finite value (coverage).",
-        f"{'scenario':17s} {'none x/y':>15s} | {'paper x/y':>17s} {'max':>7s} {'ratio':>8s} {'':4s} | "
-        f"{'full_pose x/y':>19s} {'max':>9s} {'ratio':>9s} {'':4s} {'z rmse':>7s} nan",
+        "'6-DoF' = the full pose's own model (roll, t_z and d_z estimated on every frame): its model error. "
+        "'default' = the site's default (model selection auto): it holds what 1e-3 px corners do not show beyond "
+        "their noise, so its error is the held quantities' (below that noise) rather than 0.",
+        f"Limits: paper <= {PAPER_RATIO_LIMIT:.1%}, 6-DoF <= {FULL_RATIO_LIMIT:.2%} of uncorrected; "
+        f"{', '.join(COMP_ABS_ROWS)} (the paper's model fails): 6-DoF and default max |err| <= {FULL_ABS_LIMIT_MM} mm. "
+        "nan = records without a finite value (default/paper).",
+        f"{'scenario':17s} {'none x/y':>13s} | {'paper x/y':>15s} {'max':>7s} {'ratio %':>8s} {'':4s} | "
+        f"{'6-DoF x/y':>17s} {'max':>8s} {'ratio %':>8s} {'':4s} | {'default x/y':>15s} {'max':>7s} "
+        f"{'ratio %':>8s} {'':4s} nan",
     ]
     for name in COMP_RATIO_ROWS + COMP_ABS_ROWS:
         if name not in res:
             continue
         r = res[name]
+        six, dflt = r["full_pose_6dof"], r["full_pose"]
         u = _radial(r["none"])
-        pr, fr = _radial(r["paper"]) / u, _radial(r["full_pose"]) / u
+        pr, sr, dr = _radial(r["paper"]) / u, _radial(six) / u, _radial(dflt) / u
         if name in COMP_RATIO_ROWS:
-            okp, okf = pr <= PAPER_RATIO_LIMIT, fr <= FULL_RATIO_LIMIT
+            okp, oks = pr <= PAPER_RATIO_LIMIT, sr <= FULL_RATIO_LIMIT
             checks.append(_check("compensation", f"{name} paper ratio", pr, f"<= {PAPER_RATIO_LIMIT}", okp))
-            checks.append(_check("compensation", f"{name} full_pose ratio", fr, f"<= {FULL_RATIO_LIMIT}", okf))
-            pp, pfl = _pf(okp), _pf(okf)
+            checks.append(_check("compensation", f"{name} 6-DoF ratio", sr, f"<= {FULL_RATIO_LIMIT}", oks))
+            pp, ps, pd = _pf(okp), _pf(oks), ""
         else:
-            okf = r["full_pose"]["max_mm"] <= FULL_ABS_LIMIT_MM
+            oks = six["max_mm"] <= FULL_ABS_LIMIT_MM
+            okd = dflt["max_mm"] <= FULL_ABS_LIMIT_MM
             checks.append(
-                _check(
-                    "compensation",
-                    f"{name} full_pose max abs mm",
-                    r["full_pose"]["max_mm"],
-                    f"<= {FULL_ABS_LIMIT_MM}",
-                    okf,
-                )
+                _check("compensation", f"{name} 6-DoF max abs mm", six["max_mm"], f"<= {FULL_ABS_LIMIT_MM}", oks)
             )
-            pp, pfl = "", _pf(okf)
+            checks.append(
+                _check("compensation", f"{name} default max abs mm", dflt["max_mm"], f"<= {FULL_ABS_LIMIT_MM}", okd)
+            )
+            pp, ps, pd = "", _pf(oks), _pf(okd)
         lines.append(
-            f"{name:17s} {_xy(r['none']['rmse_x_mm'], r['none']['rmse_y_mm'], 3):>15s} | "
-            f"{_xy(r['paper']['rmse_x_mm'], r['paper']['rmse_y_mm'], 5):>17s} {_f(r['paper']['max_mm'], 4):>7s} "
-            f"{_pct(pr, 4):>7s}% {pp:4s} | "
-            f"{_xy(r['full_pose']['rmse_x_mm'], r['full_pose']['rmse_y_mm'], 6):>19s} "
-            f"{_f(r['full_pose']['max_mm'], 6):>9s} {_pct(fr, 5):>8s}% {pfl:4s} "
-            f"{_f(r['full_pose']['rmse_z_mm'], 4):>7s} {r['full_pose']['n_nan']}/{r['paper']['n_nan']}"
+            f"{name:17s} {_xy(r['none']['rmse_x_mm'], r['none']['rmse_y_mm'], 3):>13s} | "
+            f"{_xy(r['paper']['rmse_x_mm'], r['paper']['rmse_y_mm'], 5):>15s} {_f(r['paper']['max_mm'], 4):>7s} "
+            f"{_pct(pr, 4):>8s} {pp:4s} | {_xy(six['rmse_x_mm'], six['rmse_y_mm'], 6):>17s} "
+            f"{_f(six['max_mm'], 6):>8s} {_pct(sr, 5):>8s} {ps:4s} | "
+            f"{_xy(dflt['rmse_x_mm'], dflt['rmse_y_mm'], 5):>15s} {_f(dflt['max_mm'], 4):>7s} {_pct(dr, 4):>8s} "
+            f"{pd:4s} {dflt['n_nan']}/{r['paper']['n_nan']}"
         )
     return lines
 
@@ -587,6 +593,13 @@ def report_e2e(runs: dict[str, Any], checks: list[Check]) -> list[str]:
                 f"{_cov(pt.get('coverage', math.nan)):>4s} | "
                 f"{_xy(et.get('rmse_x_mm', math.nan), et.get('rmse_y_mm', math.nan), 4):>13s} | "
                 f"{_xy(rx, ry, 2):>11s} | {_xy(ut.get('rmse_x_mm', math.nan), ut.get('rmse_y_mm', math.nan), 3):>13s}"
+            )
+        six = m.get("six_dof_per_frame")
+        if six is not None:
+            per = " ".join(f"{tid} {_xy(v['rmse_x_mm'], v['rmse_y_mm'], 4)}" for tid, v in six["per_target"].items())
+            lines.append(
+                f"{'':19s} {'':6s}   6-DoF + d_z per frame on the same corners (the information limit): {per}; "
+                f"all {_xy(six['rmse_x_mm'], six['rmse_y_mm'], 4)}"
             )
         bits = runs[name]["model_bits"]
         cr = runs[name]["corner_rms_px"]
@@ -712,7 +725,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=2024, help="seed of the corner benchmark")
     ap.add_argument("--long", action="store_true", help="4x the frames per run (and 3x the compensation frames)")
     ap.add_argument("--no-haze", action="store_true", help="leave out the outdoor runs with heat haze")
-    for g, dflt in (("outdoor", 16), ("slide", 12), ("bridge", 16), ("clear", 40), ("beyond", 20)):
+    for g, dflt in (("outdoor", 16), ("slide", 12), ("bridge", 16), ("clear", 60), ("beyond", 40)):
         ap.add_argument(f"--frames-{g}", type=int, default=None, help=f"frames per {g} run (default {dflt}; quick 8)")
     ap.add_argument("--out", default=str(OUT))
     args = ap.parse_args(argv)

@@ -151,6 +151,16 @@ def sim_scenario(
         out_of_plane_window_s=out_of_plane_window_s,
         t_ns=t_ns if spread else None,
     )
+    # the full pose's own model (6-DoF, d_z on every frame): the model error without the noise-driven selection
+    six = run_series(
+        with_methods(site, "full_pose", [], weak_components="estimate"),
+        corners,
+        truth,
+        out_of_plane=True,
+        out_of_plane_window_s=0.0,
+        t_ns=t_ns if spread else None,
+    )
+    out["full_pose_6dof"] = six["full_pose"]
     if spread:
         out["frame_indices"] = [int(i) for i in idx]
         out["scenario_n_frames"] = scene.n_frames

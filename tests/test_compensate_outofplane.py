@@ -43,10 +43,10 @@ def test_out_of_plane_motion_is_tracked_without_lag_by_the_default() -> None:
     auto = _series(scene, with_methods(base, "full_pose", ["paper"]), idx, 0.002, 4)  # the default site config
     per_frame = _series(scene, with_methods(base, "full_pose", [], out_of_plane=True), idx, 0.002, 4)
     # each plate's d_z is estimated from the data once its motion stands out of the corner-separation noise (a few
-    # frames for the farther plates, ~20 for T2 whose first excursion is ~3 sigma) and then on every frame, with no
+    # frames; T2, whose first excursion is ~3 sigma, within 12) and then on every frame, with no
     # smoothing (so no lag): the records are then the per-frame estimate's
     first = {tid: min(k for k in range(60) if auto[k][tid].flags & DispFlag.DZ_ESTIMATED) for tid in auto[0]}
-    assert max(first.values()) <= 24 and min(first.values()) <= 6, first
+    assert max(first.values()) <= 12 and min(first.values()) <= 6, first
     for k in range(24, 60):
         for tid, d in auto[k].items():
             assert d.flags & DispFlag.DZ_ESTIMATED, (k, tid)

@@ -28,7 +28,11 @@ see it), so it must not count as signal. :class:`WeakTest` therefore estimates `
   with probability :data:`VARIATION_P` per frame; or
 * its mean over the window is beyond what the datum's noise explains: ``mean_w^2 > burst_z^2 (var_datum +
   var_frame / m)`` (a real, lasting offset, e.g. a knocked tripod); or
-* this frame departs from the window mean by more than ``burst_z`` frame sigmas (a sudden real motion).
+* this frame departs from the window mean by more than ``burst_z`` frame sigmas (a sudden real motion); or
+* the last :data:`PERSIST_FRAMES` frames all lie beyond :data:`PERSIST_Z` sigmas of the held value 0 on the same
+  side, the sigma counting the frame's and the datum's noise (a motion growing out of the noise: estimated at
+  ~3 sigma instead of ``burst_z``, which halves what holding it can cost while it grows; it then stays estimated
+  while beyond 1 sigma, the break-even).
 
 Otherwise ``theta`` is held at 0, the paper's assumption.
 """
@@ -50,6 +54,12 @@ BREAK_EVEN_Z2 = 2.0
 
 MIN_FRAMES = 3
 """Frames before the variation test can decide (until then only an offset or a sudden frame beyond ``burst_z``)."""
+
+PERSIST_FRAMES = 2
+"""Consecutive frames beyond :data:`PERSIST_Z` sigmas (same side) that make a quantity estimated."""
+
+PERSIST_Z = 3.0
+"""Sigmas (frame and datum noise) of the persistence test."""
 
 VARIATION_P = 1e-3
 """Tail probability of the chi-square variation test (false estimation rate per frame on pure noise)."""
@@ -79,6 +89,7 @@ class WeakTest:
         self.next = 0
         self.burst_z2 = float(burst_z) ** 2
         self.last = False
+        self.run = 0  # consecutive frames beyond PERSIST_Z sigmas, signed by their side
 
     def update(self, value: float, var_frame: float, var_datum: float = 0.0) -> bool:
         """Add one frame's estimate and its variances; return whether the quantity is estimated in this frame.
@@ -100,7 +111,14 @@ class WeakTest:
         )
         offset = mean * mean > self.burst_z2 * (max(var_datum, 0.0) + vf / self.count)
         sudden = (value - mean) ** 2 > self.burst_z2 * var_frame
-        self.last = bool(varying or offset or sudden)
+        var_total = var_frame + max(var_datum, 0.0)
+        side = 1 if value > 0 else -1
+        if value * value > PERSIST_Z**2 * var_total:
+            self.run = self.run + side if self.run * side > 0 else side
+        elif not (abs(self.run) >= PERSIST_FRAMES and self.run * side > 0 and value * value > var_total):
+            self.run = 0  # (hysteresis: a persistent motion stays estimated while beyond 1 sigma, the break-even)
+        persistent = abs(self.run) >= PERSIST_FRAMES
+        self.last = bool(varying or offset or sudden or persistent)
         return self.last
 
     @property
