@@ -500,7 +500,7 @@ def clear_two_ref(
     seed: int = 11,
     depths_m: Sequence[float] = (80.0, 90.0, 100.0, 110.0, 120.0),
     lateral_m: float | Sequence[float] = (1.5, -1.5, 1.5, -1.5, 1.5),
-    height_m: float = 0.5,
+    height_m: float = 1.5,
     pitch_rms_rad: float = 40e-6,
     motion_scale: float = 1.0,
     haze: bool | HazeModel | None = False,
@@ -508,7 +508,8 @@ def clear_two_ref(
 ) -> Scene:
     """A clear outdoor site with two references (issue 8's table): five plates ``depths_m`` away, ``lateral_m`` to the
     side of (one value or one per plate; default alternately +-1.5 m, so the plates are not on one line) and
-    ``height_m`` below the optical axis, references first and last; no heat haze;
+    ``height_m`` below the optical axis (1.5 m: the plates of one side are then apart in the image, none hides
+    another), references first and last; no heat haze;
     the camera's pitch drifts and passing cars shake it (rotations about a tripod foot 1 m below the camera, small
     yaw and roll). The paper's 135 mm camera, tilt 5.1 deg right."""
     spec = CameraSpec()
