@@ -109,8 +109,15 @@ def evaluate_scene(
     for k, i in enumerate(frames):
         rng = np.random.default_rng([scene.seed, 7919, i])
         if roi:
-            crops = [(x0, y0, scene.render(i, region=(x0, y0, w, h), rng=rng)) for (x0, y0, w, h) in regions]
-            view: RoiFrame | FullFrame = RoiFrame(crops, shape)
+            images = scene.render_regions(i, regions, rng=rng) if regions else []
+            crops = [(x0, y0, img) for (x0, y0, _, _), img in zip(regions, images)]
+
+            def fetch(region: tuple[int, int, int, int], i: int = i) -> list[tuple[int, int, object]]:
+                # what live capture does for a frame it still holds: render the region asked for, its own noise
+                img = scene.render_regions(i, [region], rng=np.random.default_rng([scene.seed, 7919, i, 1]))[0]
+                return [(region[0], region[1], img)]
+
+            view: RoiFrame | FullFrame = RoiFrame(crops, shape, fetch=fetch)
         else:
             view = FullFrame(scene.render(i, rng=rng))
         obs, result = pipe.step(view, i, scene.t_ns(i))
