@@ -92,8 +92,8 @@ class RoiFrame:
 
     ``get`` answers from the one crop that holds the largest part of the requested region. With ``fetch``, a
     region that no crop holds whole is asked for (a target that jumped out of its regions: the frame costs a
-    round trip to capture, not the measurement), at most ``max_fetches`` times per frame and
-    ``max_fetch_px`` pixels each.
+    round trip to capture, not the measurement), at most ``max_fetches`` times and ``max_fetch_px`` pixels in
+    all per frame.
     """
 
     def __init__(
@@ -101,14 +101,14 @@ class RoiFrame:
         crops: list[tuple[int, int, object]],
         shape_hw: tuple[int, int],
         fetch: Fetch | None = None,
-        max_fetches: int = 4,
-        max_fetch_px: int = 2_000_000,
+        max_fetches: int = 32,
+        max_fetch_px: int = 4_000_000,
     ) -> None:
         self._shape = (int(shape_hw[0]), int(shape_hw[1]))
         self.crops: list[tuple[int, int, Image]] = []
         self._fetch = fetch
         self._fetches_left = int(max_fetches)
-        self._max_fetch_px = int(max_fetch_px)
+        self._fetch_px_left = int(max_fetch_px)
         self.fetched = 0  # crops obtained through ``fetch``
         self._add(crops)
 
@@ -136,9 +136,10 @@ class RoiFrame:
         xa, ya, xb, yb = whole
         if got is not None and got[0].shape[0] * got[0].shape[1] >= (xb - xa) * (yb - ya):
             return got
-        if (xb - xa) * (yb - ya) > self._max_fetch_px:
+        if (xb - xa) * (yb - ya) > self._fetch_px_left:
             return got
         self._fetches_left -= 1
+        self._fetch_px_left -= (xb - xa) * (yb - ya)
         more = self._fetch((xa, ya, xb - xa, yb - ya))
         if not more:
             self._fetches_left = 0  # the frame is no longer held (or capture is away): stop asking
