@@ -105,8 +105,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     run: Callable[[argparse.Namespace], int] = args._run
     try:
         return int(run(args) or 0)
-    except KeyboardInterrupt:
-        return 0
+    except KeyboardInterrupt:  # interrupted (SIGINT, or SIGTERM where a command maps it): never a success
+        return 130
 
 
 if __name__ == "__main__":
