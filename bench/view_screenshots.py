@@ -21,8 +21,10 @@ import argparse
 import base64
 import json
 import logging
+import math
 import os
 import shutil
+import signal
 import socket
 import struct
 import subprocess
@@ -31,6 +33,7 @@ import tempfile
 import time
 import urllib.parse
 import urllib.request
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -51,7 +54,6 @@ CHROMIUM_FLAGS = [
     "--use-angle=swiftshader",
     "--hide-scrollbars",
 ]
-WIDTH, HEIGHT = 1400, 1000
 
 
 def free_port() -> int:
@@ -102,18 +104,25 @@ def _board(h: int, w: int, corners: np.ndarray, x0: int, y0: int) -> np.ndarray:
     return np.clip(img + rng.normal(0, 2.0, img.shape), 0, 255).astype(np.uint8)
 
 
-def synthetic_recording(path: Path, n_frames: int = 90) -> list[str]:
-    """A small recording with every entity of the view (5 targets, crops at 6 Hz, a thumbnail per second,
-    an alarm); returns the target ids."""
+def synthetic_recording(path: Path, n_frames: int = 90, silent: Sequence[str] = ()) -> list[str]:
+    """A small recording with every entity of the view (5 targets, crops at 6 Hz with both fitted edges per
+    corner, a thumbnail per second, an alarm); returns the target ids. Targets named in ``silent`` are in the
+    site (and the blueprint) but log nothing: their views must come out empty (the check can fail)."""
     import cv2
 
     from bridgecam.view.crops import Crop
     from bridgecam.view.recorder import ViewRecorder, quality_of
 
     targets = [("P1", "reference"), ("M1", "measuring"), ("M2", "measuring"), ("M3", "measuring"), ("P2", "reference")]
+    targets += [(t, "measuring") for t in silent if t not in dict(targets)]
     t0, dt_ns, scale = 1_797_300_000_000_000_000, 33_333_333, 0.1
     rec = ViewRecorder("b01", "cam0", targets, f"rrd:{path}", units=["u1"], method="full_pose")
-    base = {tid: np.array([[300.0 + 700 * k, 540.0], [380.0 + 700 * k, 540.0]]) for k, (tid, _) in enumerate(targets)}
+    base = {
+        tid: np.array([[300.0 + 700 * k, 540.0], [380.0 + 700 * k, 540.0]])
+        for k, (tid, _) in enumerate(targets)
+        if tid not in silent
+    }
+    angles = np.array([[0.0, -np.pi / 2], [0.0, -np.pi / 2]])  # the board's edges: horizontal and vertical
     for seq in range(n_frames):
         t = t0 + seq * dt_ns
         wobble = 0.8 * np.sin(2 * np.pi * 1.3 * seq / 30)
@@ -136,9 +145,12 @@ def synthetic_recording(path: Path, n_frames: int = 90) -> list[str]:
         if seq % 5 == 0:
             for tid, c in corners.items():
                 x0, y0 = int(c[0, 0]) - 60, int(c[0, 1]) - 60
-                rec.log_crop(Crop(seq, t, tid, x0, y0, _board(120, 200, c, x0, y0)), c, status[tid])
+                crop = Crop(seq, t, tid, x0, y0, _board(120, 200, c, x0, y0))
+                rec.log_crop(crop, c, status[tid], angles_rad=angles)
         rows = []
         for k, (tid, role) in enumerate(targets):
+            if tid in silent:
+                continue
             raw = wobble * (0.5 if role == "reference" else 1.5) + 0.1 * k
             rows.append(
                 {"target_id": tid, "unit_id": "u1", "method": "full_pose", "raw_dx_mm": 0.3 * raw,
@@ -157,16 +169,23 @@ def synthetic_recording(path: Path, n_frames: int = 90) -> list[str]:
     return [t for t, _ in targets]
 
 
-def targets_of(rrd: Path) -> list[str]:
-    """Target ids of the first camera in a recording (from its crop or series entities)."""
+def cameras_of(rrd: Path) -> list[tuple[str, str, list[str], list[str]]]:
+    """``(bridge, camera, targets, units)`` of every camera in a recording, in first-seen order (from its
+    ``bridge/<b>/camera/<c>/target/<t>/…`` and ``…/unit/<u>/…`` entities; the static site document lists the
+    targets first, in site order)."""
     import rerun as rr
 
-    found: list[str] = []
+    cams: dict[tuple[str, str], tuple[list[str], list[str]]] = {}
     for ch in rr.chunk.RrdReader(rrd).store().stream():
         parts = ch.entity_path.strip("/").split("/")
-        if len(parts) >= 6 and parts[0] == "bridge" and parts[4] == "target" and parts[5] not in found:
-            found.append(parts[5])
-    return found
+        if len(parts) < 4 or parts[0] != "bridge" or parts[2] != "camera":
+            continue
+        targets, units = cams.setdefault((parts[1], parts[3]), ([], []))
+        if len(parts) >= 6 and parts[4] == "target" and parts[5] not in targets:
+            targets.append(parts[5])
+        if len(parts) >= 6 and parts[4] == "unit" and parts[5] not in units:
+            units.append(parts[5])
+    return [(b, c, t, u) for (b, c), (t, u) in cams.items()]
 
 
 # --------------------------------------------------------------------------------------------- screenshot
@@ -256,35 +275,87 @@ def _png_std(png: bytes) -> float:
     return 0.0 if img is None else float(img[img.shape[0] // 2 :].std())
 
 
-def screenshot(rrd: Path, out_png: Path, wait_s: float) -> float:
-    """Serve ``rrd`` with the rerun web viewer, open it in headless Chromium and screenshot it once it has
-    drawn (readiness: two screenshots 3 s apart that are not blank and nearly equal); returns the seconds waited."""
-    web, grpc, devtools = free_port(), free_port(), free_port()
+class _CorsFiles:
+    """Serve the files of one directory over HTTP on loopback with ``Access-Control-Allow-Origin: *`` (the web
+    viewer, on another port, fetches the recording from here), on a thread of this process."""
+
+    def __init__(self, directory: Path) -> None:
+        import functools
+        import http.server
+        import threading
+
+        class Handler(http.server.SimpleHTTPRequestHandler):
+            def end_headers(self) -> None:
+                self.send_header("Access-Control-Allow-Origin", "*")
+                super().end_headers()
+
+            def log_message(self, format: str, *args: object) -> None:
+                log.debug("http: %s", format % args)
+
+        self.server = http.server.ThreadingHTTPServer(
+            ("127.0.0.1", 0), functools.partial(Handler, directory=str(directory))
+        )
+        self.port = int(self.server.server_address[1])
+        self.thread = threading.Thread(target=self.server.serve_forever, name="rrd-http", daemon=True)
+        self.thread.start()
+
+    def url(self, name: str) -> str:
+        return f"http://127.0.0.1:{self.port}/{name}"
+
+    def close(self) -> None:
+        self.server.shutdown()
+        self.server.server_close()
+
+
+def screenshot(
+    rrd: Path,
+    out_png: Path,
+    targets: Sequence[str],
+    wait_s: float,
+    expected: Callable[[str], bool] = lambda view: True,
+    window: tuple[int, int] = (1400, 1000),
+) -> tuple[float, int, list[dict[str, object]]]:
+    """Serve ``rrd`` to the rerun web viewer (bundled in rerun-sdk: ``rerun --serve-web URL`` hosts only the
+    viewer, which fetches the recording over HTTP from a second loopback server here), open it in headless
+    Chromium (``window`` px) and screenshot it through the DevTools protocol until it has drawn: a screenshot
+    in which exactly the views ``expected`` says are rendered (:func:`check_image`) and that differs by less
+    than 0.5 grey levels on average from the one before (the viewer loads and draws progressively, and plays
+    the recording from its start), or ``wait_s`` runs out. The recording's own default blueprint is used, as a
+    user opening it sees it.
+
+    Returns the seconds waited, the number of screenshots taken and the last check."""
+    import cv2
+
+    web, devtools = free_port(), free_port()
+    files = Path(tempfile.mkdtemp(prefix="view-serve-"))
+    (files / "view.rrd").symlink_to(rrd.resolve())
+    http = _CorsFiles(files)
     env = {**os.environ, "CI": "1"}  # no rerun analytics
     rerun = Path(sys.executable).parent / "rerun"
     server = subprocess.Popen(
-        [str(rerun), "--serve-web", "--web-viewer-port", str(web), "--port", str(grpc), str(rrd)],
+        [str(rerun), "--serve-web", "--web-viewer-port", str(web), http.url("view.rrd")],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
         env=env,
+        start_new_session=True,  # its own group: the Python entry point starts the viewer binary as a child
     )
     browser: subprocess.Popen[bytes] | None = None
     profile = tempfile.mkdtemp(prefix="chromium-")
+    shots = 0
+    rows: list[dict[str, object]] = []
     try:
         wait_port(web, 60)
-        wait_port(grpc, 60)
-        proxy = urllib.parse.quote(f"rerun+http://localhost:{grpc}/proxy", safe="")
-        url = f"http://127.0.0.1:{web}?url={proxy}"  # the form `rerun --serve-web` prints
+        url = f"http://127.0.0.1:{web}/?{urllib.parse.urlencode([('url', http.url('view.rrd'))])}"
         cmd = [
             chromium(),
             *CHROMIUM_FLAGS,
             f"--user-data-dir={profile}",
-            f"--window-size={WIDTH},{HEIGHT}",
+            f"--window-size={window[0]},{window[1]}",
             f"--remote-debugging-port={devtools}",
             url,
         ]
         log.info("chromium: %s", " ".join(cmd))
-        browser = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        browser = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
         wait_port(devtools, 60)
         pages: list[dict[str, str]] = []
         deadline = time.monotonic() + 60
@@ -296,103 +367,150 @@ def screenshot(rrd: Path, out_png: Path, wait_s: float) -> float:
             raise RuntimeError("chromium opened no page")
         cdp = _Cdp(pages[0]["webSocketDebuggerUrl"])
         t0 = time.monotonic()
-        last: bytes | None = None
-        png = b""
+        last: np.ndarray | None = None
         while time.monotonic() - t0 < wait_s:
-            time.sleep(3.0)
+            time.sleep(2.0)
             t_shot = time.monotonic()
             png = base64.b64decode(str(cdp.call("Page.captureScreenshot", format="png")["data"]))
-            log.info(
-                "screenshot after %.0f s took %.1f s, std %.1f",
-                time.monotonic() - t0,
-                time.monotonic() - t_shot,
-                _png_std(png),
-            )
+            shots += 1
+            img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+            if img is None:
+                continue
             out_png.write_bytes(png)  # the latest, also when the wait runs out
-            if last is not None and _png_std(png) > 10.0 and abs(_png_std(png) - _png_std(last)) < 0.2:
+            if os.environ.get("VIEW_SHOTS_KEEP"):
+                (out_png.parent / f"shot-{shots:03d}.png").write_bytes(png)
+            grey = img.mean(axis=2)
+            diff = math.inf if last is None or last.shape != grey.shape else float(np.mean(np.abs(grey - last)))
+            rows = check_image(img, targets)
+            done = {str(r["view"]) for r in rows if r["rendered"]}
+            log.info(
+                "screenshot after %.0f s (took %.1f s): %d of %d views rendered, change %.2f",
+                time.monotonic() - t0, time.monotonic() - t_shot, len(done), len(rows), diff,
+            )  # fmt: skip
+            if done == {str(r["view"]) for r in rows if expected(str(r["view"]))} and diff < 0.5:
                 break
-            last = png
+            last = grey
         cdp.close()
-        out_png.write_bytes(png)
-        return time.monotonic() - t0
+        return time.monotonic() - t0, shots, rows
     finally:
         if browser is not None:
-            browser.terminate()
+            os.killpg(browser.pid, signal.SIGTERM)
             browser.wait(timeout=30)
-        server.terminate()
+        os.killpg(server.pid, signal.SIGTERM)
         server.wait(timeout=30)
+        http.close()
         shutil.rmtree(profile, ignore_errors=True)
+        shutil.rmtree(files, ignore_errors=True)
 
 
-def _cells(n_targets: int, box: tuple[int, int, int, int]) -> dict[str, tuple[int, int, int, int]]:
-    """Expected view rectangles ``(x0, y0, x1, y1)`` inside the viewport ``box``, from the blueprint shares
-    (bridgecam.view.blueprint.camera_layout: a top row of share 1.6 with five equal columns, then a row per
-    target of share 1 with columns 2 : 3 : 2.5 : 2.5)."""
-    x0, y0, x1, y1 = box
-    shares = [1.6] + [1.0] * n_targets
-    heights = np.array(shares) / sum(shares) * (y1 - y0)
-    tops = y0 + np.r_[0, np.cumsum(heights)]
-    out: dict[str, tuple[int, int, int, int]] = {}
+SEPARATOR_TOLERANCE = 3.0  # grey levels: egui draws panel and view separators as 1-px lines of one grey
 
-    def row(names: list[str], col_shares: list[float], top: float, bottom: float) -> None:
-        widths = np.array(col_shares) / sum(col_shares) * (x1 - x0)
-        lefts = x0 + np.r_[0, np.cumsum(widths)]
-        for k, name in enumerate(names):
-            # the inner part of each view: leave out its title bar and borders
-            out[name] = (int(lefts[k] + 6), int(top + 24), int(lefts[k + 1] - 6), int(bottom - 6))
 
-    row(["frame", "events", "corrected dx", "corrected dy", "camera motion"], [2, 2, 2, 2, 2], tops[0], tops[1])
-    for i in range(n_targets):
-        row(
-            [f"T{i} crop", f"T{i} dx dy", f"T{i} sigma blur", f"T{i} contrast residual"],
-            [2, 3, 2.5, 2.5],
-            tops[i + 1],
-            tops[i + 2],
-        )
+def _separators(grey: np.ndarray, coverage: float) -> list[int]:
+    """Rows at least ``coverage`` of whose pixels have one (non-white, non-black) grey: separator lines."""
+    out = []
+    for y in range(grey.shape[0]):
+        r = grey[y]
+        v = float(np.median(r))
+        if 120.0 < v < 250.0 and np.mean(np.abs(r - v) < SEPARATOR_TOLERANCE) >= coverage:
+            out.append(y)
     return out
 
 
-def _viewport(img: np.ndarray) -> tuple[int, int, int, int]:
-    """The viewport between the viewer's top bar, side panels and time panel: the largest block of rows and
-    columns whose mean differs from the panels' chrome is approximated by fixed margins of the 0.41 layout,
-    refined by looking for the panel separators (long uniform lines)."""
-    h, w = img.shape[:2]
+def viewport(img: np.ndarray) -> tuple[int, int, int, int] | None:
+    """``(x0, y0, x1, y1)`` of the viewer's viewport, found from egui's separator lines: the top bar and the
+    time panel are bounded by lines across the whole window; the lines between the blueprint's rows run
+    exactly across the viewport, between the side panels (when they are shown). None while no layout of
+    rows is drawn (the page loading, the welcome screen)."""
     grey = img[..., :3].mean(axis=2)
-    # columns/rows that are nearly uniform over most of their length are separators or empty chrome
-    col_std = grey[int(0.1 * h) : int(0.7 * h)].std(axis=0)
-    row_std = grey[:, int(0.3 * w) : int(0.7 * w)].std(axis=1)
-    left = next((x for x in range(int(0.35 * w), 0, -1) if col_std[x] < 1.0), 0)
-    right = next((x for x in range(int(0.65 * w), w) if col_std[x] < 1.0), w)
-    top = next((y for y in range(0, int(0.2 * h)) if row_std[y] > 5.0), 0)
-    bottom = next((y for y in range(int(0.95 * h), int(0.5 * h), -1) if row_std[y] > 5.0), h)
-    return left, top, right, bottom
+    h, w = grey.shape
+    full = _separators(grey, 0.95)
+    top = next((y for y in full if y < 0.2 * h), 0)
+    bottom = next((y for y in full if y > top + 0.3 * h), h)
+    inner = [y for y in _separators(grey[:, :], 0.3) if top + 5 < y < bottom - 5 and y not in full]
+    lefts, rights = [], []
+    for y in inner:
+        r = grey[y]
+        xs = np.flatnonzero(np.abs(r - np.median(r)) < SEPARATOR_TOLERANCE)
+        lefts.append(int(xs.min()))
+        rights.append(int(xs.max()))
+    if not lefts:
+        return None
+    return int(np.median(lefts)), top + 1, int(np.median(rights)), bottom
 
 
-def check(png: Path, n_targets: int) -> list[dict[str, object]]:
-    """Per expected view: pixel std and share of pixels away from the panel background; rendered or not."""
+def _cells(targets: Sequence[str], box: tuple[int, int, int, int]) -> dict[str, tuple[str, tuple[int, int, int, int]]]:
+    """Expected views ``name -> (kind, (x0, y0, x1, y1))`` inside the viewport ``box``, from the blueprint's
+    shares (bridgecam.view.blueprint.camera_layout: a top row of share 1.6 with five equal columns, then a row
+    per target of share 1 with columns 2 : 3 : 2.5 : 2.5); each rectangle leaves out the view's title bar."""
+    x0, y0, x1, y1 = box
+    shares = [1.6] + [1.0] * len(targets)
+    tops = y0 + np.r_[0, np.cumsum(np.array(shares) / sum(shares) * (y1 - y0))]
+    out: dict[str, tuple[str, tuple[int, int, int, int]]] = {}
+
+    def row(views: list[tuple[str, str]], col_shares: list[float], top: float, bottom: float) -> None:
+        lefts = x0 + np.r_[0, np.cumsum(np.array(col_shares) / sum(col_shares) * (x1 - x0))]
+        for k, (name, kind) in enumerate(views):
+            out[name] = (kind, (int(lefts[k] + 6), int(top + 26), int(lefts[k + 1] - 6), int(bottom - 4)))
+
+    top_views = [("frame", "image"), ("events", "log"), ("corrected dx", "series"), ("corrected dy", "series"),
+                 ("camera motion", "series")]  # fmt: skip
+    row(top_views, [2, 2, 2, 2, 2], tops[0], tops[1])
+    for i, t in enumerate(targets):
+        views = [(f"{t} crop", "image"), (f"{t} dx dy", "series"), (f"{t} sigma blur", "series"),
+                 (f"{t} contrast residual", "series")]  # fmt: skip
+        row(views, [2, 3, 2.5, 2.5], tops[i + 1], tops[i + 2])
+    return out
+
+
+# What "rendered" means per kind of view (measured on the viewer's empty views: "No data available." covers about
+# 2 % of an image view; an empty plot draws grey axes and grid only; an empty text log only its header row):
+IMAGE_MIN_SHARE = 0.08  # image views: share of pixels away from the view's background by > 25 grey levels
+SERIES_MIN_SHARE = 0.03  # plots: share of dark pixels (grey < 170): an empty plot's axes and tick labels make
+# about 1.2 %, its series lines and legend (reference targets are drawn in grey, so not colour) 5-10 %
+LOG_MIN_SHARE = 0.01  # text logs: share of dark pixels (grey < 150) below the header row: the log lines
+LOG_HEADER_PX = 50
+
+
+def check_image(img: np.ndarray, targets: Sequence[str]) -> list[dict[str, object]]:
+    """Per view of the blueprint: the measure of its kind and whether it rendered (see the constants above)."""
+
+    found = viewport(img)
+    box = found or (0, 0, 0, 0)
+    grey = img[..., :3].mean(axis=2)
+    rows: list[dict[str, object]] = []
+    for name, (kind, (x0, y0, x1, y1)) in _cells(targets, box).items():
+        cell = grey[y0:y1, x0:x1] if found is not None and x1 > x0 and y1 > y0 else grey[:0, :0]
+        if cell.size == 0:  # no layout drawn yet (loading, welcome screen), or a view too small to hold anything
+            rows.append(
+                {"view": name, "kind": kind, "box": [x0, y0, x1, y1], "measure": 0.0, "rendered": False,
+                 "viewport": None if found is None else list(found)}
+            )  # fmt: skip
+            continue
+        if kind == "image":
+            values, counts = np.unique(np.rint(cell), return_counts=True)
+            bg = float(values[np.argmax(counts)])
+            measure, limit = float(np.mean(np.abs(cell - bg) > 25)), IMAGE_MIN_SHARE
+        elif kind == "series":
+            measure, limit = float(np.mean(cell < 170)), SERIES_MIN_SHARE
+        else:
+            body = grey[y0 + LOG_HEADER_PX : y1, x0:x1]
+            measure, limit = (float(np.mean(body < 150)) if body.size else 0.0), LOG_MIN_SHARE
+        rows.append(
+            {"view": name, "kind": kind, "box": [x0, y0, x1, y1], "measure": round(measure, 4),
+             "limit": limit, "rendered": measure >= limit, "viewport": None if found is None else list(found)}
+        )  # fmt: skip
+    return rows
+
+
+def check(png: Path, targets: Sequence[str]) -> list[dict[str, object]]:
+    """:func:`check_image` of a PNG file."""
     import cv2
 
     img = cv2.imread(str(png), cv2.IMREAD_COLOR)
     if img is None:
         raise RuntimeError(f"cannot read {png}")
-    box = _viewport(img)
-    grey = img.mean(axis=2)
-    rows = []
-    for name, (x0, y0, x1, y1) in _cells(n_targets, box).items():
-        cell = grey[y0:y1, x0:x1]
-        bg = float(np.median(cell)) if cell.size else 0.0
-        busy = float(np.mean(np.abs(cell - bg) > 12)) if cell.size else 0.0
-        std = float(cell.std()) if cell.size else 0.0
-        rows.append(
-            {
-                "view": name,
-                "box": [x0, y0, x1, y1],
-                "std": round(std, 2),
-                "busy": round(busy, 4),
-                "rendered": std > 3.0 and busy > 0.002,
-            }
-        )
-    return rows
+    return check_image(img, targets)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -400,37 +518,61 @@ def main(argv: list[str] | None = None) -> int:
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--rrd", type=Path, help="a recording, e.g. the demo's data/demo/bridgecam.rrd")
     src.add_argument("--synthetic", type=Path, help="write a small synthetic recording here and use it")
+    p.add_argument(
+        "--silent-target", action="append", default=[], help="(--synthetic) a target in the site that logs nothing: "
+        "its views must come out not rendered, the others rendered"
+    )  # fmt: skip
     p.add_argument("--picture", type=Path, default=None, help="also copy the screenshot here (docs/rerun-view.png)")
     p.add_argument("--out", type=Path, default=REPO / "bench" / "results" / "view_screenshots.json")
-    p.add_argument("--wait-s", type=float, default=40.0, help="real time given to the viewer to load and draw")
+    p.add_argument("--wait-s", type=float, default=600.0, help="real time given to the viewer to load and draw")
+    p.add_argument("--window", default="1400x1000", help="browser window, WIDTHxHEIGHT px")
+    p.add_argument("--frames", type=int, default=90, help="(--synthetic) frames of the recording (30 fps)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    silent = list(args.silent_target)
     if args.synthetic:
         rrd = args.synthetic
-        tids = synthetic_recording(rrd)
+        tids = synthetic_recording(rrd, args.frames, silent=silent)
     else:
         rrd = args.rrd
-        tids = targets_of(rrd)
+        cams = cameras_of(rrd)
+        if not cams:
+            log.error("%s holds no bridge/<b>/camera/<c> entities", rrd)
+            return 2
+        tids = cams[0][2]  # the first camera's tab is the one shown
     png = Path(tempfile.mkdtemp(prefix="view-shot-")) / "view.png"
     t = time.monotonic()
-    waited_s = screenshot(rrd, png, args.wait_s)
-    rows = check(png, len(tids))
-    print(f"{'view':<28} {'std':>7} {'busy':>7}  rendered")
+
+    def wanted(view: str) -> bool:
+        return not any(view.startswith(f"{s} ") for s in silent)
+
+    w, h = (int(x) for x in args.window.lower().split("x"))
+    waited_s, shots, rows = screenshot(rrd, png, tids, args.wait_s, wanted, (w, h))
+    print(f"{'view':<28} {'kind':<7} {'measure':>8} {'limit':>7}  rendered  expected")
+    ok = bool(rows)
     for r in rows:
-        print(f"{r['view']:<28} {r['std']:>7.2f} {r['busy']:>7.4f}  {r['rendered']}")
-    ok = all(r["rendered"] for r in rows)
-    print(f"{sum(bool(r['rendered']) for r in rows)} of {len(rows)} views rendered ({time.monotonic() - t:.0f} s)")
+        expected = wanted(str(r["view"]))
+        r["expected"] = expected
+        ok &= bool(r["rendered"]) == expected
+        print(f"{r['view']:<28} {r['kind']:<7} {r['measure']:>8.4f} {r.get('limit', 0):>7.3f}  "
+              f"{r['rendered']!s:<8}  {expected}")  # fmt: skip
+    n = sum(bool(r["rendered"]) for r in rows)
+    print(f"{n} of {len(rows)} views rendered, {'as expected' if ok else 'NOT as expected'} "
+          f"({shots} screenshots, {waited_s:.0f} s in the browser, {time.monotonic() - t:.0f} s in all)")  # fmt: skip
     args.out.parent.mkdir(parents=True, exist_ok=True)
     result = {
         "rrd": str(rrd),
         "targets": tids,
+        "silent_targets": silent,
         "waited_s": round(waited_s, 1),
+        "screenshots": shots,
         "screenshot": str(png),
+        "viewport": rows[0]["viewport"] if rows else None,
         "views": rows,
-        "all_rendered": ok,
+        "as_expected": ok,
     }
     args.out.write_text(json.dumps(result, indent=2) + "\n")
-    if args.picture:
+    if args.picture and png.exists():
         args.picture.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(png, args.picture)
     return 0 if ok else 1

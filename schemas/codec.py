@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import pyarrow as pa
 
 from bridgecam.schemas.errors import MESSAGE_ERROR_KINDS, MessageError
-from bridgecam.schemas.messages import SCHEMA_KEY, SCHEMA_VERSION, SCHEMAS, VERSION_KEY
+from bridgecam.schemas.messages import LEGACY_SCHEMAS, SCHEMA_KEY, SCHEMA_VERSIONS, SCHEMAS, VERSION_KEY, upgrade
 
 __all__ = ["ENCODING", "MESSAGE_ERROR_KINDS", "Decoded", "MessageError", "decode", "encode"]
 
@@ -30,7 +30,8 @@ _EOS = b"\xff\xff\xff\xff\x00\x00\x00\x00"
 
 @dataclass(frozen=True)
 class Decoded:
-    """A decoded message: schema ``name``, its ``version`` and the record ``batch`` (views into the payload)."""
+    """A decoded message: schema ``name``, the ``version`` it was sent in and the record ``batch`` (views into the
+    payload), always in the current schema of ``name`` (an older version is upgraded: messages.upgrade)."""
 
     name: str
     version: str
@@ -46,10 +47,15 @@ def _identify(schema: pa.Schema) -> tuple[str, str]:
     if name not in SCHEMAS:
         raise MessageError("unknown_schema", f"unknown schema {name[:64]!r}")
     version = raw_version.decode("utf-8", "replace") if raw_version is not None else ""
-    if version != SCHEMA_VERSION:
-        raise MessageError("wrong_version", f"{name} version {version[:16]!r}, this build reads {SCHEMA_VERSION!r}")
-    if not schema.equals(SCHEMAS[name], check_metadata=False):
-        expected = ", ".join(f"{f.name}:{f.type}" for f in SCHEMAS[name])
+    if version == SCHEMA_VERSIONS[name]:
+        registered = SCHEMAS[name]
+    elif (name, version) in LEGACY_SCHEMAS:
+        registered = LEGACY_SCHEMAS[(name, version)]
+    else:
+        readable = sorted([SCHEMA_VERSIONS[name], *(v for n, v in LEGACY_SCHEMAS if n == name)])
+        raise MessageError("wrong_version", f"{name} version {version[:16]!r}, this build reads {readable}")
+    if not schema.equals(registered, check_metadata=False):
+        expected = ", ".join(f"{f.name}:{f.type}" for f in registered)
         got = ", ".join(f"{f.name}:{f.type}" for f in schema)
         raise MessageError("schema_mismatch", f"{name} fields [{got}] != registered [{expected}]")
     return name, version
@@ -59,7 +65,8 @@ def encode(batch: pa.RecordBatch) -> bytes:
     """Serialise one message batch to an Arrow IPC stream.
 
     Raises MessageError (``unknown_schema``/``wrong_version``/``schema_mismatch``) if the batch is not a
-    registered message, so nothing unreadable is ever published.
+    registered message, so nothing unreadable is ever published. A batch of an older version that this build
+    still reads is sent as it is (a test stands in for an older producer that way).
     """
     _identify(batch.schema)
     sink = pa.BufferOutputStream()
@@ -136,4 +143,6 @@ def _decode_stream(buf: pa.Buffer, expected: str | Collection[str] | None) -> De
     for field, column in zip(batch.schema, batch.columns, strict=True):
         if column.null_count:
             raise MessageError("bad_content", f"{name}.{field.name} has {column.null_count} null(s)")
+    if version != SCHEMA_VERSIONS[name]:
+        batch = upgrade(batch, name)
     return Decoded(name=name, version=version, batch=batch)

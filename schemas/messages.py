@@ -1,8 +1,13 @@
 """Arrow schemas of every bus message and the converters between them and the in-process types.
 
 Each message is one Arrow record batch whose schema carries two metadata keys, ``bridgecam.schema`` (the
-message name, a key of :data:`SCHEMAS`) and ``bridgecam.version`` (:data:`SCHEMA_VERSION`); the codec
-(:mod:`bridgecam.schemas.codec`) sends it as a self-describing Arrow IPC stream (DESIGN.md rule 6).
+message name, a key of :data:`SCHEMAS`) and ``bridgecam.version`` (its entry in :data:`SCHEMA_VERSIONS`); the
+codec (:mod:`bridgecam.schemas.codec`) sends it as a self-describing Arrow IPC stream (DESIGN.md rule 6).
+
+Versions are per schema. A new version only appends fields with a neutral default (NaN, ``""``); the schema of
+every older version a build still reads stays in :data:`LEGACY_SCHEMAS`, and :func:`upgrade` turns such a batch
+into the current schema (the defaults appended), so a newer consumer reads an older producer's messages. An
+older consumer rejects a newer message (``wrong_version``): upgrade consumers (store, view, notify) first.
 :data:`SCHEMAS` is the single source of truth for field names and types: the store writes Parquet with it
 and the docs are generated from it.
 
@@ -20,7 +25,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -33,6 +38,7 @@ from bridgecam.schemas.types import CameraMotion, Displacement, FrameObservation
 SCHEMA_KEY = b"bridgecam.schema"
 VERSION_KEY = b"bridgecam.version"
 SCHEMA_VERSION = "1"
+"""The version of every schema that has never changed (see :data:`SCHEMA_VERSIONS`)."""
 
 PIXEL_DTYPES: dict[str, np.dtype[Any]] = {"uint8": np.dtype("u1"), "uint16": np.dtype("<u2")}
 SEVERITIES = ("info", "warning", "alarm", "error")
@@ -49,10 +55,10 @@ def _bad(reason: str, kind: str = "bad_content") -> Exception:
     return MessageError(kind, reason)
 
 
-def _schema(name: str, fields: Sequence[tuple[str, pa.DataType]]) -> pa.Schema:
+def _schema(name: str, fields: Sequence[tuple[str, pa.DataType]], version: str = SCHEMA_VERSION) -> pa.Schema:
     return pa.schema(
         [pa.field(n, t) for n, t in fields],
-        metadata={SCHEMA_KEY: name.encode(), VERSION_KEY: SCHEMA_VERSION.encode()},
+        metadata={SCHEMA_KEY: name.encode(), VERSION_KEY: version.encode()},
     )
 
 
@@ -110,21 +116,21 @@ _CORNER_FLOATS = (
     "c0_residual_dn",
     "c1_residual_dn",
 )
+_CORNER_ANGLES = ("c0_theta1_rad", "c0_theta2_rad", "c1_theta1_rad", "c1_theta2_rad")
+"""Version 2: the two fitted edge angles of each corner (services/detect/xcorner.py; NaN when not fitted)."""
 
-CORNERS = _schema(
-    "corners",
-    [
-        ("bridge", _S),
-        ("camera", _S),
-        ("seq", _I64),
-        ("t_capture_ns", _I64),
-        ("target_id", _S),
-        ("status", _I8),
-        ("status_name", _S),
-        *[(n, _F64) for n in _CORNER_FLOATS],
-        ("t_detect_ns", _I64),
-    ],
-)
+_CORNERS_V1 = [
+    ("bridge", _S),
+    ("camera", _S),
+    ("seq", _I64),
+    ("t_capture_ns", _I64),
+    ("target_id", _S),
+    ("status", _I8),
+    ("status_name", _S),
+    *[(n, _F64) for n in _CORNER_FLOATS],
+    ("t_detect_ns", _I64),
+]
+CORNERS = _schema("corners", [*_CORNERS_V1, *[(n, _F64) for n in _CORNER_ANGLES]], "2")
 
 _DISP_FLOATS = (
     "raw_dx_mm",
@@ -181,19 +187,30 @@ MOTION = _schema(
     ],
 )
 
+_EVENTS_V1 = [
+    ("bridge", _S),
+    ("camera", _S),
+    ("t_ns", _I64),
+    ("seq", _I64),
+    ("kind", _S),
+    ("severity", _S),
+    ("subject", _S),
+    ("message", _S),
+    ("service", _S),
+]
+ALARM_TRANSITIONS = ("", "raised", "cleared")
+"""``events.alarm``: empty for an event that is not an alarm transition."""
 EVENTS = _schema(
     "events",
     [
-        ("bridge", _S),
-        ("camera", _S),
-        ("t_ns", _I64),
-        ("seq", _I64),
-        ("kind", _S),
-        ("severity", _S),
-        ("subject", _S),
-        ("message", _S),
-        ("service", _S),
+        *_EVENTS_V1,
+        # version 2: what an alarm transition is, without reading its message
+        ("alarm", _S),  # "raised", "cleared" or "" (not an alarm)
+        ("alarm_kind", _S),  # which alarm: "displacement", "rate", ... ("" if not an alarm)
+        ("alarm_threshold", _F64),  # its threshold, in alarm_unit (NaN if none)
+        ("alarm_unit", _S),  # "mm", "mm/s", ...
     ],
+    "2",
 )
 
 _HEALTH_COUNTERS = ("received", "published", "gaps", "rejected", "duplicates", "queue_depth", "queue_dropped")
@@ -227,6 +244,28 @@ THUMBNAIL = _schema(
     ],
 )
 
+TARGET_CROP = _schema(
+    "target_crop",
+    [
+        ("bridge", _S),
+        ("camera", _S),
+        ("seq", _I64),
+        ("t_capture_ns", _I64),
+        ("target_id", _S),
+        ("x0", _I32),  # full-frame column of the crop's pixel [0, 0], px
+        ("y0", _I32),
+        ("w", _I32),
+        ("h", _I32),
+        ("dtype", _S),  # of the pixels: uint8 | uint16
+        ("png", _BIN),  # lossless PNG (bridgecam.schemas.png)
+    ],
+)
+"""A per-target crop kept in the lake (stream ``crops``, written by the store at a few Hz from ``rois``); not a
+bus message, so not in :data:`SCHEMAS`."""
+
+LAKE_SCHEMAS: dict[str, pa.Schema] = {"crops": TARGET_CROP}
+"""Streams the store derives and keeps that are not bus messages, by stream name."""
+
 SCHEMAS: dict[str, pa.Schema] = {
     "frame": FRAME,
     "roi_frame": ROI_FRAME,
@@ -238,7 +277,52 @@ SCHEMAS: dict[str, pa.Schema] = {
     "health": HEALTH,
     "thumbnail": THUMBNAIL,
 }
-"""Every message schema by name; the single source of truth for field names and types."""
+"""Every message schema by name, at its current version; the single source of truth for field names and types."""
+
+SCHEMA_VERSIONS: dict[str, str] = {n: (sc.metadata or {})[VERSION_KEY].decode() for n, sc in SCHEMAS.items()}
+"""The current version of each schema."""
+
+LEGACY_SCHEMAS: dict[tuple[str, str], pa.Schema] = {
+    ("corners", "1"): _schema("corners", _CORNERS_V1),
+    ("events", "1"): _schema("events", _EVENTS_V1),
+}
+"""Older versions still read (and upgraded by :func:`upgrade`), by (name, version)."""
+
+
+def _default_column(t: pa.DataType, n: int) -> pa.Array:
+    if pa.types.is_floating(t):
+        return pa.array(np.full(n, np.nan), t)
+    if pa.types.is_string(t):
+        return pa.array([""] * n, t)
+    if pa.types.is_integer(t):
+        return pa.array(np.zeros(n, dtype=np.int64), t)
+    raise TypeError(f"no default for an appended field of type {t}")  # pragma: no cover - a schema bug
+
+
+def upgrade(batch: pa.RecordBatch, name: str | None = None) -> pa.RecordBatch:
+    """``batch`` in the current schema of its message: an older version gets the fields appended since, with
+    their defaults (NaN, ``""``); a current one is returned as it is. Works for tables read back from Parquet
+    too (columns matched by name, metadata replaced by the current schema's).
+
+    Raises ValueError for an unknown schema or a field missing that no newer version added.
+    """
+    name = name or schema_name(batch.schema)
+    if name not in SCHEMAS:
+        raise ValueError(f"unknown schema {name!r}")
+    target = SCHEMAS[name]
+    if batch.schema.equals(target, check_metadata=True):
+        return batch
+    names = set(batch.schema.names)
+    n = batch.num_rows
+    cols = []
+    for f in target:
+        if f.name in names:
+            cols.append(batch.column(f.name).cast(f.type))
+        elif any(f.name not in old.names for (nm, _), old in LEGACY_SCHEMAS.items() if nm == name):
+            cols.append(_default_column(f.type, n))
+        else:
+            raise ValueError(f"{name} batch lacks field {f.name!r}")
+    return pa.RecordBatch.from_arrays(cols, schema=target)
 
 
 def schema_name(schema: pa.Schema) -> str | None:
@@ -552,6 +636,7 @@ def corners_table(obs: FrameObservations, bridge: str, camera: str, t_detect_ns:
     ct = np.array([t.contrast_dn for t in targets], dtype=np.float64).reshape(n, 2)
     bl = np.array([t.blur_px for t in targets], dtype=np.float64).reshape(n, 2)
     rs = np.array([t.residual_dn for t in targets], dtype=np.float64).reshape(n, 2)
+    an = np.array([t.angles_rad for t in targets], dtype=np.float64).reshape(n, 2, 2)
     floats = {
         "c0_x_px": cx[:, 0, 0],
         "c0_y_px": cx[:, 0, 1],
@@ -567,6 +652,10 @@ def corners_table(obs: FrameObservations, bridge: str, camera: str, t_detect_ns:
         "c1_blur_px": bl[:, 1],
         "c0_residual_dn": rs[:, 0],
         "c1_residual_dn": rs[:, 1],
+        "c0_theta1_rad": an[:, 0, 0],
+        "c0_theta2_rad": an[:, 0, 1],
+        "c1_theta1_rad": an[:, 1, 0],
+        "c1_theta2_rad": an[:, 1, 1],
     }
     statuses = [TargetStatus(t.status) for t in targets]
     return pa.RecordBatch.from_arrays(
@@ -580,13 +669,15 @@ def corners_table(obs: FrameObservations, bridge: str, camera: str, t_detect_ns:
             pa.array([s.name for s in statuses], _S),
             *[pa.array(floats[k], _F64) for k in _CORNER_FLOATS],
             pa.array([t_det] * n, _I64),
+            *[pa.array(floats[k], _F64) for k in _CORNER_ANGLES],
         ],
         schema=CORNERS,
     )
 
 
 def observations_from_table(batch: pa.RecordBatch) -> FrameObservations:
-    """Inverse of :func:`corners_table`; exact (bit-for-bit floats, NaN included).
+    """Inverse of :func:`corners_table`; exact (bit-for-bit floats, NaN included). A version-1 batch (no edge
+    angles) reads with NaN angles.
 
     Raises MessageError for a zero-row batch (``empty``), rows of different frames, unknown status codes
     or duplicate target ids (``bad_content``).
@@ -597,7 +688,8 @@ def observations_from_table(batch: pa.RecordBatch) -> FrameObservations:
     seqs, ts = _col(batch, "seq"), _col(batch, "t_capture_ns")
     if any(s != seqs[0] for s in seqs) or any(t != ts[0] for t in ts):
         raise _bad("corners rows belong to different frames")
-    f = {k: _floats(batch, k) for k in _CORNER_FLOATS}
+    batch = upgrade(batch, "corners")
+    f = {k: _floats(batch, k) for k in (*_CORNER_FLOATS, *_CORNER_ANGLES)}
     ids, codes = _col(batch, "target_id"), _col(batch, "status")
     if len(set(ids)) != len(ids):
         raise _bad("duplicate target ids in corners batch")
@@ -615,6 +707,9 @@ def observations_from_table(batch: pa.RecordBatch) -> FrameObservations:
             contrast_dn=np.array([f["c0_contrast_dn"][i], f["c1_contrast_dn"][i]]),
             blur_px=np.array([f["c0_blur_px"][i], f["c1_blur_px"][i]]),
             residual_dn=np.array([f["c0_residual_dn"][i], f["c1_residual_dn"][i]]),
+            angles_rad=np.array(
+                [[f["c0_theta1_rad"][i], f["c0_theta2_rad"][i]], [f["c1_theta1_rad"][i], f["c1_theta2_rad"][i]]]
+            ),
         )
     return FrameObservations(seq=seqs[0], t_capture_ns=ts[0], targets=targets)
 
@@ -705,7 +800,11 @@ def motion_from_table(batch: pa.RecordBatch) -> list[CameraMotion]:
 
 @dataclass(frozen=True)
 class Event:
-    """One event record; ``t_ns == 0`` means "now" when the table is built, ``seq == -1`` no frame."""
+    """One event record; ``t_ns == 0`` means "now" when the table is built, ``seq == -1`` no frame.
+
+    An alarm transition says so in ``alarm`` (``raised`` / ``cleared``), with which alarm (``alarm_kind``, e.g.
+    ``displacement`` or ``rate``), its threshold and the threshold's unit; other events leave them empty.
+    """
 
     kind: str
     subject: str
@@ -713,6 +812,10 @@ class Event:
     severity: str = "info"
     seq: int = -1
     t_ns: int = 0
+    alarm: str = ""
+    alarm_kind: str = ""
+    alarm_threshold: float = float("nan")
+    alarm_unit: str = ""
 
 
 def events_table(
@@ -734,13 +837,15 @@ def events_table(
     rows: list[Event] = []
     for e in events:
         if isinstance(e, Event):
-            rows.append(e if e.t_ns else Event(e.kind, e.subject, e.message, e.severity, e.seq, now))
+            rows.append(e if e.t_ns else replace(e, t_ns=now))
         else:
             kind, subject, message = e
             rows.append(Event(kind, subject, message, severity, seq, now))
     for r in rows:
         if r.severity not in SEVERITIES:
             raise ValueError(f"severity must be one of {SEVERITIES}, got {r.severity!r}")
+        if r.alarm not in ALARM_TRANSITIONS:
+            raise ValueError(f"alarm must be one of {ALARM_TRANSITIONS}, got {r.alarm!r}")
     n = len(rows)
     return pa.RecordBatch.from_arrays(
         [
@@ -753,15 +858,25 @@ def events_table(
             pa.array([r.subject for r in rows], _S),
             pa.array([r.message for r in rows], _S),
             pa.array([service] * n, _S),
+            pa.array([r.alarm for r in rows], _S),
+            pa.array([r.alarm_kind for r in rows], _S),
+            pa.array([float(r.alarm_threshold) for r in rows], _F64),
+            pa.array([r.alarm_unit for r in rows], _S),
         ],
         schema=EVENTS,
     )
 
 
 def events_from_table(batch: pa.RecordBatch) -> list[Event]:
-    """Inverse of :func:`events_table` (bridge, camera and service stay in the batch)."""
+    """Inverse of :func:`events_table` (bridge, camera and service stay in the batch); a version-1 batch reads
+    with empty alarm fields."""
     _check_schema(batch, "events")
-    c = {k: _col(batch, k) for k in ("kind", "subject", "message", "severity", "seq", "t_ns")}
+    batch = upgrade(batch, "events")
+    c = {
+        k: _col(batch, k)
+        for k in ("kind", "subject", "message", "severity", "seq", "t_ns", "alarm", "alarm_kind", "alarm_unit")
+    }
+    c["alarm_threshold"] = [float(x) for x in _floats(batch, "alarm_threshold")]
     out = [Event(**{k: v[i] for k, v in c.items()}) for i in range(batch.num_rows)]
     for e in out:
         if e.severity not in SEVERITIES:

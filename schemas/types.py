@@ -59,6 +59,8 @@ class TargetObservation:
     contrast_dn: F64 = field(default_factory=lambda: np.full(2, np.nan))  # black-white amplitude
     blur_px: F64 = field(default_factory=lambda: np.full(2, np.nan))  # fitted edge blur sigma
     residual_dn: F64 = field(default_factory=lambda: np.full(2, np.nan))  # RMS fit residual
+    # fitted edge angles (corner, [theta1 more horizontal, theta2 more vertical]), rad, image axes (x right, y down)
+    angles_rad: F64 = field(default_factory=lambda: np.full((2, 2), np.nan))
 
     @property
     def centre_xy_px(self) -> F64:

@@ -33,3 +33,25 @@ def test_lost_values_and_other_targets_never_alarm() -> None:
     st = AlarmState([AlarmConfig(target="M1", max_abs_mm=1.0)])
     assert st.update(_d(0, math.nan)) == []
     assert st.update(_d(1, 50.0, target="M2")) == []
+
+
+def test_alarm_transitions_name_themselves_in_the_event_fields() -> None:
+    from bridgecam.schemas import messages
+
+    st = AlarmState([AlarmConfig(target="M1", max_abs_mm=1.0, max_rate_mm_per_s=1000.0)])
+    (raised,) = st.update(_d(0, 1.5))
+    ev = raised.event(seq=0, t_ns=5)
+    assert (ev.kind, ev.alarm, ev.alarm_kind, ev.alarm_threshold, ev.alarm_unit) == (
+        "alarm_displacement", "raised", "displacement", 1.0, "mm",
+    )  # fmt: skip
+    (cleared,) = st.update(_d(1, 0.5))
+    assert (cleared.alarm, cleared.alarm_kind, cleared.threshold, cleared.unit) == (
+        "cleared",
+        "displacement",
+        1.0,
+        "mm",
+    )
+    kind, severity, subject, message = cleared  # still the tuple the compensate service unpacks
+    assert (kind, severity, subject) == ("alarm_cleared", "info", "M1")
+    back = messages.events_from_table(messages.events_table([cleared.event(1, 7)], "b", "c", "compensate"))
+    assert back[0].alarm == "cleared" and back[0].alarm_kind == "displacement"

@@ -85,7 +85,7 @@ def test_every_schema_round_trips_with_its_metadata(name: str) -> None:
     batch = sample_batches()[name]
     payload = codec.encode(batch)
     dec = codec.decode(payload)
-    assert dec.name == name and dec.version == m.SCHEMA_VERSION
+    assert dec.name == name and dec.version == m.SCHEMA_VERSIONS[name]
     assert dec.batch.schema.equals(m.SCHEMAS[name], check_metadata=True)
     assert dec.batch.serialize().equals(batch.serialize())  # bitwise (RecordBatch.equals has NaN != NaN)
 
@@ -202,7 +202,7 @@ def _rejected(payload: bytes | bytearray | memoryview) -> MessageError:
 
 
 def test_wrong_version_is_rejected() -> None:
-    batch = _replace_metadata(sample_batches()["corners"], bridgecam_version=b"2")
+    batch = _replace_metadata(sample_batches()["corners"], bridgecam_version=b"99")
     assert _rejected(_raw_stream(batch)).kind == "wrong_version"
     with pytest.raises(MessageError):
         codec.encode(batch)
@@ -334,3 +334,57 @@ def test_converters_reject_batches_of_another_schema() -> None:
 def test_message_error_kind_is_checked() -> None:
     with pytest.raises(ValueError):
         MessageError("whatever", "x")
+
+
+# ------------------------------------------------------------------------------------- versions (per schema)
+
+
+def _as_version_1(batch: pa.RecordBatch, name: str) -> pa.RecordBatch:
+    """What an older producer sends: the version-1 fields only, under the version-1 schema."""
+    old = m.LEGACY_SCHEMAS[(name, "1")]
+    return pa.RecordBatch.from_arrays([batch.column(f.name) for f in old], schema=old)
+
+
+def test_events_of_an_older_producer_decode_with_empty_alarm_fields() -> None:
+    new = m.events_table([m.Event("alarm_cleared", "M1", "rate 1.00 mm/s back below limit", t_ns=5)], "b", "c", "s")
+    payload = codec.encode(_as_version_1(new, "events"))
+    dec = codec.decode(payload)
+    assert (dec.name, dec.version) == ("events", "1")
+    assert dec.batch.schema.equals(m.EVENTS, check_metadata=True)
+    (ev,) = m.events_from_table(dec.batch)
+    assert (ev.kind, ev.subject, ev.alarm, ev.alarm_kind, ev.alarm_unit) == ("alarm_cleared", "M1", "", "", "")
+    assert np.isnan(ev.alarm_threshold)
+
+
+def test_alarm_fields_round_trip_in_version_2() -> None:
+    ev = m.Event("alarm_rate", "M1", "rate 12 mm/s", "alarm", 7, 9, "raised", "rate", 10.0, "mm/s")
+    dec = codec.decode(codec.encode(m.events_table([ev], "b", "c", "compensate")))
+    assert dec.version == m.SCHEMA_VERSIONS["events"] == "2"
+    assert m.events_from_table(dec.batch) == [ev]
+    with pytest.raises(ValueError, match="alarm must be one of"):
+        m.events_table([m.Event("x", "M1", "", alarm="maybe")], "b", "c", "s")
+
+
+def test_corners_of_an_older_producer_decode_with_nan_edge_angles() -> None:
+    obs = _observations()
+    dec = codec.decode(codec.encode(_as_version_1(m.corners_table(obs, "b", "c", t_detect_ns=1), "corners")))
+    assert dec.version == "1"
+    back = m.observations_from_table(dec.batch)
+    for tid, t in obs.targets.items():
+        np.testing.assert_array_equal(back.targets[tid].corners_xy_px, t.corners_xy_px)
+        assert np.all(np.isnan(back.targets[tid].angles_rad))
+
+
+def test_edge_angles_round_trip_exactly() -> None:
+    obs = _observations()
+    obs.targets["T1"].angles_rad[:] = [[0.01, -1.55], [0.02, -1.56]]
+    back = m.observations_from_table(codec.decode(codec.encode(m.corners_table(obs, "b", "c"))).batch)
+    np.testing.assert_array_equal(back.targets["T1"].angles_rad, obs.targets["T1"].angles_rad)
+
+
+def test_upgrade_rejects_a_batch_missing_an_original_field() -> None:
+    old = m.LEGACY_SCHEMAS[("events", "1")]
+    batch = m.events_table([m.Event("k", "s", "m", t_ns=1)], "b", "c", "svc").drop_columns(["message"])
+    with pytest.raises(ValueError, match="lacks field 'message'"):
+        m.upgrade(batch, "events")
+    assert "message" in old.names

@@ -4,6 +4,7 @@ time, acknowledgements, reminders), the state file, the retry schedule and the m
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -188,3 +189,26 @@ def test_webhook_credentials_never_reach_logs_or_the_dead_letter_file() -> None:
         == "https://hooks.example.org:8443/b01/hook"
     )
     assert redact("http://127.0.0.1:8080/hook") == "http://127.0.0.1:8080/hook"
+
+
+def test_version_2_events_name_the_alarm_so_no_wording_is_read() -> None:
+    """An events-v2 transition says what it is (``alarm``, ``alarm_kind``): a clearing in any wording ends the
+    alarm it names, and a raise of an alarm kind notify has no name for still opens an episode."""
+    book = EpisodeBook()
+    up_rate = Event("alarm_rate", "T3", "rate 512 mm/s exceeds 400 mm/s", "alarm", 600, 10 * S, "raised", "rate", 400.0,
+                    "mm/s")  # fmt: skip
+    up_disp = Event("alarm_displacement", "T3", "|d| = 4.2 mm", "alarm", 600, 10 * S, "raised", "displacement", 4.0,
+                    "mm")  # fmt: skip
+    down_rate = Event("alarm_cleared", "T3", "the rate is fine again", "info", 720, 12 * S, "cleared", "rate", 400.0,
+                      "mm/s")  # fmt: skip
+    out = book.on_events([up_rate, up_disp, down_rate], B, C)
+    assert [(n.type, n.alarm) for n in out] == [("raised", "rate"), ("raised", "displacement"), ("cleared", "rate")]
+    assert alarm_of_clear(down_rate.message) is None  # the wording alone could not have told which one
+    tilt = Event("alarm_tilt", "T3", "tilt above 0.5 deg", "alarm", 800, 14 * S, "raised", "tilt", 0.5, "deg")
+    assert [(n.type, n.alarm) for n in book.on_event(tilt, B, C)] == [("raised", "tilt")]
+    # a clearing that does not say which alarm, with two open on the target, changes nothing (counted)
+    before = book.suppressed
+    assert (
+        book.on_event(Event("alarm_cleared", "T3", "?", "info", 900, 15 * S, "cleared", "", math.nan, ""), B, C) == []
+    )
+    assert book.suppressed == before + 1

@@ -19,6 +19,7 @@ import rerun as rr
 
 from bridgecam.schemas import messages
 from bridgecam.schemas.types import TargetStatus
+from bridgecam.store.crops import CropKeeper
 from bridgecam.store.parquet_sink import ParquetSink
 from bridgecam.view.paths import CameraPaths
 
@@ -141,16 +142,22 @@ def write_lake(root: Path, n_frames: int, *, pixels: bool, cameras: tuple[str, .
             for s in range(0, n_frames, 30):
                 th = messages.thumbnail_batch(jpeg, s, int(t[s]), "cap", 1920, 1080, 0.1)
                 total += sink.commit_table(_with_ids(th, "b01", cam), "thumbnails", src).rows_written
+            # the crops the store keeps: capture's rois through the store's own CropKeeper (every frame here, 25 Hz;
+            # noise, so the PNGs do not compress away and the pixels dominate the lake)
+            keeper = CropKeeper(rate_hz=25.0)
+            rng = np.random.default_rng(3)
             for s0 in range(0, n_frames, 1000):  # committed in pieces: the writer's memory stays small too
                 crops_rows = []
                 for s in range(s0, min(n_frames, s0 + 1000)):
                     crops = []
                     for k, (tid, _) in enumerate(tids):
                         c = _corner_xy(k, s)
-                        px = np.full((30, 140), 50 + k, np.uint8)
+                        px = rng.integers(40 + k, 60 + k, (30, 140), dtype=np.uint8)
                         crops.append(messages.RoiCrop(tid, int(c[0, 0]) - 20, 385, px))
-                    crops_rows.append(_with_ids(messages.roi_batch(crops, s, int(t[s]), "cap", 1920, 1080), "b01", cam))
-                total += sink.commit_table(pa.concat_tables(crops_rows), "rois", src).rows_written
+                    kept = keeper.take(messages.roi_batch(crops, s, int(t[s]), "cap", 1920, 1080), "b01", cam)
+                    assert kept is not None and kept.num_rows == n
+                    crops_rows.append(pa.Table.from_batches([kept]))
+                total += sink.commit_table(pa.concat_tables(crops_rows), "crops", src).rows_written
     return total
 
 
@@ -236,6 +243,18 @@ def test_stored_crops_are_decimated_and_drawn_with_the_corners_of_their_frame(re
     np.testing.assert_allclose(
         pts[41], [[c[0, 0] - x0 + 0.5, c[0, 1] - y0 + 0.5], [c[1, 0] - x0 + 0.5, c[1, 1] - y0 + 0.5]]
     )
+    assert len(np.asarray(crops[15]).reshape(-1)) == 30 * 140  # the stored crop, whole
+    # both fitted edges through each corner (the lake's corners carry angles of 0.02 rad): four segments, each
+    # across its corner-fit window, through its corner
+    strips = _frames(replayed, p.crop_fit("M1"), "LineStrips2D:strips")[41]
+    assert len(strips) == 4
+    for k, seg in enumerate(strips):
+        a, b = np.asarray(seg, dtype=np.float64)
+        corner = np.asarray(pts[41][k // 2])
+        d = b - a
+        # through the corner, at the stored angle (rerun keeps float32 positions)
+        assert abs(d[0] * (corner - a)[1] - d[1] * (corner - a)[0]) / np.hypot(*d) < 1e-3
+        assert math.atan2(d[1], d[0]) % math.pi == pytest.approx(0.02, abs=1e-5)
     assert sorted(_frames(replayed, p.image, "EncodedImage:blob")) == [30, 60]
     # cam1 kept no pixels: its series replay all the same
     assert _frames(replayed, CameraPaths("b01", "cam1").crop("M7"), "Image:buffer") == {}
@@ -271,8 +290,8 @@ def test_replay_memory_does_not_grow_with_the_period(tmp_path: Path) -> None:
     write_lake(tmp_path / "big", big_n, pixels=True, cameras=("cam0",))
     small = _measure(tmp_path / "small", tmp_path / "small.rrd")
     big = _measure(tmp_path / "big", tmp_path / "big.rrd")
-    assert big["rows"]["displacements"] == 6 * big_n and big["rows"]["rois"] == 3 * big_n  # everything was read
-    # loaded whole, the big lake's streams would take ~10x the small one's memory (rois alone: 3 crops of
-    # 4.2 KB per frame = 75 MB); the replay's peak grows by less than a few batches
+    assert big["rows"]["displacements"] == 6 * big_n and big["rows"]["crops"] == 3 * big_n  # everything was read
+    # loaded whole, the big lake's streams would take ~10x the small one's memory (crops alone: 3 PNGs of
+    # about 4 KB per frame = 70 MB); the replay's peak grows by less than a few batches
     grown_mb = (int(big["maxrss_kb"]) - int(small["maxrss_kb"])) / 1024
     assert grown_mb < 40, (small, big)

@@ -79,4 +79,6 @@ def best_effort(stream: str) -> StreamQos:
 
 def zenoh_encoding(schema_name: str) -> zenoh.Encoding:
     """``application/vnd.apache.arrow.stream;<schema>;v=<version>`` for a publisher of ``schema_name``."""
-    return zenoh.Encoding(ENCODING).with_schema(f"{schema_name};v={messages.SCHEMA_VERSION}")
+    return zenoh.Encoding(ENCODING).with_schema(
+        f"{schema_name};v={messages.SCHEMA_VERSIONS.get(schema_name, messages.SCHEMA_VERSION)}"
+    )

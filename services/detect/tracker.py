@@ -641,6 +641,7 @@ class Tracker:
             contrast_dn=f.contrast_dn.copy(),
             blur_px=f.blur_px.copy(),
             residual_dn=f.residual_dn.copy(),
+            angles_rad=f.angles_rad.copy(),
         )
 
     def _set_lost(self, tr: _Track, region: tuple[int, int, int, int], obs: dict[str, TargetObservation]) -> None:

@@ -1,9 +1,11 @@
 """Alarm episodes: from ``events`` records to notifications, once per episode and once on clearing.
 
 Pure (no Zenoh, no I/O but the optional state file): :class:`EpisodeBook` sees every event and returns the
-:class:`Notification` rows to deliver. An *episode* is one alarm of one target, from the event that raised it
-(``alarm_displacement`` or ``alarm_rate``, published by compensate on the threshold crossing) to the
-``alarm_cleared`` event that ends it.
+:class:`Notification` rows to deliver. An *episode* is one alarm of one target, from the event that raised it to the
+event that clears it. Events say so themselves (``events`` schema version 2: ``alarm`` = ``raised`` /
+``cleared`` and ``alarm_kind`` = which alarm, e.g. ``displacement`` or ``rate``); events of an older producer
+(version 1, empty ``alarm``) are read by their kind (``alarm_displacement``, ``alarm_rate``, ``alarm_cleared``)
+and, for a clearing, compensate's wording (:func:`alarm_of_clear`).
 
 - **One notification per episode** (``raised``) and one when it ends (``cleared``).
 - **De-duplication by a stable id**: the episode id is derived from the raising event itself (bridge, camera,
@@ -50,7 +52,8 @@ def episode_id(bridge: str, camera: str, target: str, alarm: str, t_ns: int) -> 
 
 
 def alarm_of_clear(message: str) -> str | None:
-    """Which alarm an ``alarm_cleared`` message ends (compensate's wording: ``rate …`` or ``|d| = …``)."""
+    """Which alarm a version-1 ``alarm_cleared`` message ends (compensate's wording: ``rate …`` or ``|d| = …``);
+    a version-2 event names it in ``alarm_kind``."""
     text = message.strip().lower()
     if text.startswith("rate"):
         return "rate"
@@ -186,10 +189,18 @@ class EpisodeBook:
         return out
 
     def on_event(self, ev: Event, bridge: str, camera: str) -> list[Notification]:
+        if ev.alarm == "raised" and ev.alarm_kind:
+            return self._raise(ev, bridge, camera, ev.alarm_kind)
+        if ev.alarm == "cleared":
+            return self._clear(ev, bridge, camera, ev.alarm_kind or None)
+        if ev.alarm:
+            self.suppressed += 1  # a transition without the alarm it belongs to: nothing to match it to
+            return []
+        # an older producer (events version 1): the transition is in the kind, the cleared alarm in the wording
         if ev.kind in RAISE_KINDS:
             return self._raise(ev, bridge, camera, RAISE_KINDS[ev.kind])
         if ev.kind == CLEAR_KIND:
-            return self._clear(ev, bridge, camera)
+            return self._clear(ev, bridge, camera, alarm_of_clear(ev.message))
         return []
 
     def _raise(self, ev: Event, bridge: str, camera: str, alarm: str) -> list[Notification]:
@@ -237,8 +248,7 @@ class EpisodeBook:
         self._alias[eid] = eid
         return [_notice(ep, "raised", ev.t_ns)]
 
-    def _clear(self, ev: Event, bridge: str, camera: str) -> list[Notification]:
-        alarm = alarm_of_clear(ev.message)
+    def _clear(self, ev: Event, bridge: str, camera: str, alarm: str | None) -> list[Notification]:
         candidates = [
             e
             for e in self.episodes.values()

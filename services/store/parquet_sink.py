@@ -101,6 +101,8 @@ STREAM_LAYOUTS: dict[str, StreamLayout] = {
     # events may carry seq = -1 (not tied to a frame): ordered by time, identical rows are duplicates
     "events": StreamLayout("t_ns", "t_ns", ("t_ns", "seq", "kind", "severity", "subject", "message", "service")),
     "health": StreamLayout("t_ns", "t_ns", ("t_ns", "service", "instance")),
+    # per-target crops kept for replay (bridgecam.store.crops; schema messages.TARGET_CROP)
+    "crops": StreamLayout("t_capture_ns", "seq", ("seq", "t_capture_ns", "target_id")),
 }
 """Layouts of the record streams of :data:`bridgecam.schemas.messages.SCHEMAS` that the store keeps."""
 

@@ -20,11 +20,13 @@ from typing import Any
 import pyarrow as pa
 import zenoh
 
-from bridgecam.common.runtime import QOS, Message, Service, zenoh_encoding
+from bridgecam.common.runtime import QOS, Message, Service, best_effort, zenoh_encoding
 from bridgecam.common.svcargs import EXIT_CONFIG, add_service_arguments, load_site_or_exit, make_service
 from bridgecam.schemas import messages
 from bridgecam.schemas.codec import encode
+from bridgecam.schemas.errors import MessageError
 from bridgecam.store.compaction import compact, compact_crowded
+from bridgecam.store.crops import CropKeeper
 from bridgecam.store.fs import filesystem_for
 from bridgecam.store.history import iter_history, query_history
 from bridgecam.store.journal import Journal, parse_segment_name
@@ -50,6 +52,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--s3-access-key", default=None, help="(default: $AWS_ACCESS_KEY_ID)")
     p.add_argument("--s3-secret-key", default=None, help="(default: $AWS_SECRET_ACCESS_KEY)")
     p.add_argument("--streams", default=",".join(STREAMS), help="comma-separated record streams to store")
+    p.add_argument(
+        "--crop-rate-hz",
+        type=float,
+        default=2.0,
+        help="keep per-target crops from capture's rois at this rate per target (stream crops, PNG) for "
+        "`bridgecam view --from-store`; 0 keeps none",
+    )
+    p.add_argument("--crop-max-side-px", type=int, default=256, help="larger crops (search regions) are not kept")
 
 
 class Store:
@@ -234,12 +244,32 @@ def run(args: argparse.Namespace) -> int:
                 store.append(stream, logical_source(bridge, camera, msg), msg.batch)
 
             svc.subscribe(stream, on_msg, key=key)
+        if args.crop_rate_hz > 0:
+            _keep_crops(svc, store, bridge, camera, CropKeeper(args.crop_rate_hz, args.crop_max_side_px))
         store.start_committing(args.commit_s, args.compact_s)
         svc.on_stop(store.close)
         _serve_history(svc, root, fs, bridge, camera, store)
         code = svc.run()
     log.info("store: %d rows journaled; sink %s", store.rows, store.sink.stats)
     return code
+
+
+def _keep_crops(svc: Service, store: Store, bridge: str, camera: str, keeper: CropKeeper) -> None:
+    """Journal decimated per-target crops of capture's ``rois`` as the ``crops`` stream (bridgecam.store.crops).
+
+    Best effort, like the view: a ring inbox that drops its oldest message rather than pushing back on the
+    frames; a crop batch whose pixels do not match its header is counted and logged, never stored."""
+
+    def on_rois(msg: Message) -> None:
+        try:
+            batch = keeper.take(msg.batch, bridge, camera)
+        except MessageError as exc:
+            log.warning("rois seq %s: crops not kept: %s", msg.stamp.seq if msg.stamp else "?", exc)
+            return
+        if batch is not None:
+            store.append("crops", logical_source(bridge, camera, msg), batch)
+
+    svc.subscribe("rois", on_rois, qos=best_effort("rois"), history=False)
 
 
 def _serve_history(svc: Service, root: str, fs: Any, bridge: str, camera: str, store: Store | None = None) -> None:

@@ -117,6 +117,7 @@ def default_blueprint(
     *,
     window_s: float | None = None,
     collapse_panels: bool = False,
+    follow: bool = False,
 ) -> rrb.Blueprint:
     """Build the default layout: one camera's layout, or a tab per camera (bridge/camera) for several.
 
@@ -129,6 +130,9 @@ def default_blueprint(
         (a scrolling live view); None shows the whole recording.
     collapse_panels
         Hide the blueprint, selection and time panels (kiosk display).
+    follow
+        Start with the time cursor following the latest data (a recording opens showing all of it) instead of
+        rerun's default of playing it from the start.
 
     Returns
     -------
@@ -141,6 +145,10 @@ def default_blueprint(
     root = layouts[0] if len(layouts) == 1 else rrb.Tabs(*layouts, name="cameras")
     return rrb.Blueprint(
         root,
-        rrb.TimePanel(timeline=paths.TIMELINE_CAPTURE),
+        rrb.TimePanel(
+            timeline=paths.TIMELINE_CAPTURE,
+            state="collapsed" if collapse_panels else None,
+            play_state="following" if follow else None,
+        ),
         collapse_panels=collapse_panels,
     )

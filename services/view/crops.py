@@ -3,7 +3,7 @@
 Pure numpy (no rerun, no Zenoh). The view gets pixels before the corners fitted on them (capture publishes
 ``rois`` or ``frames``, detect answers with ``corners`` later), so :class:`PendingCrops` keeps a few
 decimated crops per target until the corners of the same ``seq`` arrive; :func:`overlay` then maps the fitted
-corners, the edge through them and the corner-fit windows into crop pixels.
+corners, both fitted edge lines through each corner and the corner-fit windows into crop pixels.
 
 Pixel conventions: bridgecam pixel centres are integers (pixel ``i`` covers ``[i - 0.5, i + 0.5)``); rerun puts
 pixel ``i``'s centre at ``i + 0.5``. A full-frame point ``x_px`` in a crop whose pixel ``[0, 0]`` is full-frame
@@ -102,9 +102,10 @@ class Overlay:
     """What is drawn on a crop, in rerun crop coordinates (pixel ``i`` centre at ``i + 0.5``)."""
 
     corners_xy: F64  # (2, 2): left, right corner
-    edge_xy: F64  # (2, 2): the board's middle edge through both corners, clipped to the crop
+    edges_xy: F64  # (n, 2, 2): line segments; see :func:`overlay`
     window_mins_xy: F64  # (2, 2): top-left of each corner-fit window
     window_size_px: float  # side of each window, 2R + 1
+    fitted_edges: bool  # True: each corner's two fitted edges; False: the line through both corners
 
 
 def _clip_line(p: F64, q: F64, w: float, h: float) -> F64 | None:
@@ -123,8 +124,23 @@ def _clip_line(p: F64, q: F64, w: float, h: float) -> F64 | None:
     return np.array([p + t0 * d, p + t1 * d])
 
 
-def overlay(crop: Crop, corners_xy_px: F64, half_window_px: int | None = None) -> Overlay | None:
-    """Corners, edge line and corner-fit windows of ``corners_xy_px`` (full-frame px) drawn on ``crop``.
+def _edge_in_box(p: F64, theta_rad: float, lo: F64, size: float) -> F64 | None:
+    """The segment of the line through ``p`` at angle ``theta_rad`` (direction ``(cos, sin)``, image axes) inside
+    the square ``[lo, lo + size]``."""
+    seg = _clip_line(p - lo, p - lo + np.array([math.cos(theta_rad), math.sin(theta_rad)]), size, size)
+    return None if seg is None else seg + lo
+
+
+def overlay(
+    crop: Crop, corners_xy_px: F64, half_window_px: int | None = None, angles_rad: F64 | None = None
+) -> Overlay | None:
+    """Corners, edge lines and corner-fit windows of ``corners_xy_px`` (full-frame px) drawn on ``crop``.
+
+    ``angles_rad`` (2, 2): per corner the two fitted edge angles ``theta1, theta2`` of detect's X-corner model
+    (services/detect/xcorner.py: edge ``k`` is ``-(x - cx) sin(theta_k) + (y - cy) cos(theta_k) = 0``). Each
+    corner then gets both its fitted edges, drawn across its corner-fit window (four segments). Without finite
+    angles (an older detect, ``corners`` version 1) the one line through both corners is drawn instead,
+    across the crop.
 
     None when a corner is not finite (a lost target is drawn as its bare crop, never with old positions).
     """
@@ -135,13 +151,27 @@ def overlay(crop: Crop, corners_xy_px: F64, half_window_px: int | None = None) -
     pts = c - offset + 0.5
     R = corner_half_window_px(float(np.hypot(*(c[1] - c[0]))), half_window_px)
     mins = np.rint(c) - R - offset  # left edge of pixel round(c) - R, in rerun coordinates
+    size = float(2 * R + 1)
     h, w = crop.pixels.shape[:2]
-    edge = _clip_line(pts[0], pts[1], float(w), float(h)) if np.any(pts[1] != pts[0]) else None
+    a = None if angles_rad is None else np.asarray(angles_rad, dtype=np.float64).reshape(2, 2)
+    segments: list[F64] = []
+    fitted = a is not None and bool(np.all(np.isfinite(a)))
+    if fitted:
+        assert a is not None
+        for k in (0, 1):
+            for j in (0, 1):
+                seg = _edge_in_box(pts[k], float(a[k, j]), mins[k], size)
+                if seg is not None:
+                    segments.append(seg)
+    else:
+        edge = _clip_line(pts[0], pts[1], float(w), float(h)) if np.any(pts[1] != pts[0]) else None
+        segments.append(pts.copy() if edge is None else edge)
     return Overlay(
         corners_xy=pts,
-        edge_xy=pts.copy() if edge is None else edge,
+        edges_xy=np.array(segments, dtype=np.float64).reshape(-1, 2, 2),
         window_mins_xy=mins,
-        window_size_px=float(2 * R + 1),
+        window_size_px=size,
+        fitted_edges=fitted,
     )
 
 

@@ -643,20 +643,23 @@ class ViewRecorder:
         corners_xy_px: NDArray[np.float64] | None,
         status: str = "ok",
         *,
+        angles_rad: NDArray[np.float64] | None = None,
         bridge: str | None = None,
         camera: str | None = None,
     ) -> None:
-        """Log a target's crop (lossless ``Image``) with its fitted corners, edge line and corner-fit windows.
+        """Log a target's crop (lossless ``Image``) with its fitted corners, edge lines and corner-fit windows.
 
-        ``corners_xy_px``: the corners fitted on this frame (full-frame px) or None. Only ``ok`` / ``doubtful``
-        targets get an overlay (doubtful in yellow); otherwise the overlay is cleared, never held.
+        ``corners_xy_px``: the corners fitted on this frame (full-frame px) or None; ``angles_rad`` (2, 2): each
+        corner's two fitted edge angles (``corners`` fields ``c<k>_theta1_rad, c<k>_theta2_rad``), drawn as both
+        edges through each corner (:func:`bridgecam.view.crops.overlay`). Only ``ok`` / ``doubtful`` targets get
+        an overlay (doubtful in yellow); otherwise the overlay is cleared, never held.
         """
         px = np.asarray(crop.pixels)
         if px.ndim not in (2, 3) or px.size == 0 or px.dtype not in (np.uint8, np.uint16):
             raise ViewInputError(f"crop of {crop.target_id!r} must be a non-empty uint8/uint16 image, got {px.dtype}")
         cam = self._cam(bridge, camera)
         st = str(status).lower()
-        ov = overlay(crop, corners_xy_px, cam.half_window_px) if corners_xy_px is not None else None
+        ov = overlay(crop, corners_xy_px, cam.half_window_px, angles_rad) if corners_xy_px is not None else None
         if st not in _DRAWN_STATUSES:
             ov = None
         base = cam.paths.crop(crop.target_id)
@@ -677,7 +680,7 @@ class ViewRecorder:
                 color = np.array([[*rgb, 255], [*rgb, 255]], dtype=np.uint8)
                 fit = [
                     rr.Points2D(ov.corners_xy, labels=["L", "R"], colors=color),
-                    rr.LineStrips2D([ov.edge_xy]),
+                    rr.LineStrips2D(list(ov.edges_xy), colors=np.array([[*rgb, 255]], dtype=np.uint8)),
                     rr.Boxes2D(mins=ov.window_mins_xy, sizes=np.full((2, 2), ov.window_size_px)),
                 ]
             self.rec.log(cam.paths.crop_fit(crop.target_id), *fit)  # type: ignore[arg-type]

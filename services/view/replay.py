@@ -8,8 +8,9 @@ read-ahead, each sent to rerun with ``send_columns`` and flushed before the next
 stays bounded by a few batches whatever the period's length (tests/test_view_replay.py measures it).
 
 Streams used: ``displacements`` (raw and corrected series, the chosen method), ``motion``, ``corners``
-(per-corner fit quality; the overlay of stored crops), ``events`` (the log), and, where the store kept them,
-``thumbnails`` (thumbnail schema) and ``rois`` (roi_frame schema: the crops around the targets), decimated to
+(per-corner fit quality; the overlay of stored crops: corners, both fitted edges, windows), ``events`` (the
+log), and, where the store kept them, ``thumbnails`` (thumbnail schema) and ``crops`` (the per-target PNG crops
+the store keeps at a few Hz, bridgecam.store.crops, schema messages.TARGET_CROP), decimated further to
 ``crop_rate_hz`` per target. Without stored pixels the series still replay.
 """
 
@@ -28,6 +29,7 @@ import pyarrow.compute as pc
 import pyarrow.dataset as ds
 import pyarrow.fs as pafs
 
+from bridgecam.schemas.png import decode_png
 from bridgecam.view.crops import Crop, PendingCrops
 from bridgecam.view.paths import MOTION_FIELDS, QUALITY_FIELDS
 from bridgecam.view.recorder import CHOSEN_METHOD_KEYS, ViewRecorder
@@ -43,7 +45,7 @@ _TIME_COLUMN = {
     "motion": "t_capture_ns",
     "events": "t_ns",
     "thumbnails": "t_capture_ns",
-    "rois": "t_capture_ns",
+    "crops": "t_capture_ns",
 }
 _PARTITIONING = ds.partitioning(pa.schema([("date", pa.date32())]), flavor="hive")
 
@@ -311,27 +313,35 @@ class _CameraReplay:
                     log.warning("replay: stored thumbnail seq %s rejected: %s", r.get("seq"), exc)
             self.rec.flush()
 
-    def _corner_lookup(self) -> Iterator[dict[tuple[int, str], tuple[np.ndarray, str]]]:
-        cols = ["seq", "target_id", "status_name", "c0_x_px", "c0_y_px", "c1_x_px", "c1_y_px"]
+    def _corner_lookup(self) -> Iterator[dict[tuple[int, str], tuple[np.ndarray, str, np.ndarray]]]:
+        """Per batch of stored corners: (seq, target) -> (corners (2, 2) px, status, edge angles (2, 2) rad; NaN
+        in a lake written before ``corners`` version 2)."""
+        xy_cols = ["c0_x_px", "c0_y_px", "c1_x_px", "c1_y_px"]
+        angle_cols = ["c0_theta1_rad", "c0_theta2_rad", "c1_theta1_rad", "c1_theta2_rad"]
+        cols = ["seq", "target_id", "status_name", *xy_cols, *angle_cols]
         for b in _batches(
             self.fs, self.base, "corners", self.bridge, self.camera, self.t0, self.t1, cols, self.batch_rows
         ):
             seq = _np(b, "seq", np.int64)
-            xy = np.stack([_np(b, c) for c in cols[3:]], axis=1).reshape(-1, 2, 2)
+            xy = np.stack([_np(b, c) for c in xy_cols], axis=1).reshape(-1, 2, 2)
+            nan = np.full(b.num_rows, np.nan)
+            names = b.schema.names
+            ang = np.stack([_np(b, c) if c in names else nan for c in angle_cols], axis=1).reshape(-1, 2, 2)
             tids, st = _strings(b, "target_id"), _strings(b, "status_name")
-            yield {(int(seq[i]), str(tids[i])): (xy[i], str(st[i])) for i in range(b.num_rows)}
+            yield {(int(seq[i]), str(tids[i])): (xy[i], str(st[i]), ang[i]) for i in range(b.num_rows)}
 
     def crops(self) -> None:
-        """Stored crops (``rois``), decimated per target, each drawn with the corners fitted on it.
+        """Stored crops (``crops``), decimated per target, each drawn with the corners fitted on it.
 
-        A merge join on ``seq`` of two ascending streams: at most one batch of corners is held at a time.
+        A merge join on ``seq`` of two ascending streams: at most one batch of corners and one of crops is held
+        at a time, and a crop is decoded only when it is shown.
         """
         pending = PendingCrops(self.crop_interval_ns, max_pending=1)
         lookup_iter = self._corner_lookup()
-        lookup: dict[tuple[int, str], tuple[np.ndarray, str]] = {}
+        lookup: dict[tuple[int, str], tuple[np.ndarray, str, np.ndarray]] = {}
         max_seq = -1
-        cols = ["seq", "t_capture_ns", "target_id", "x0", "y0", "w", "h", "channels", "dtype", "pixels"]
-        for b in self.batches("rois", cols):
+        cols = ["seq", "t_capture_ns", "target_id", "x0", "y0", "w", "h", "dtype", "png"]
+        for b in self.batches("crops", cols):
             seqs, ts, tids = _np(b, "seq", np.int64), _np(b, "t_capture_ns", np.int64), _strings(b, "target_id")
             for i in range(b.num_rows):
                 tid, seq, t = str(tids[i]), int(seqs[i]), int(ts[i])
@@ -349,21 +359,27 @@ class _CameraReplay:
                         break
                     lookup = nxt
                     max_seq = max((s for s, _ in lookup), default=max_seq)
-                corners, status = lookup.get((seq, tid), (None, "lost"))
-                self.rec.log_crop(crop, corners, status, **self.kw)
+                corners, status, angles = lookup.get((seq, tid), (None, "lost", None))
+                self.rec.log_crop(crop, corners, status, angles_rad=angles, **self.kw)
                 self.report.crops += 1
             self.rec.flush()
 
 
 def _crop_of(b: pa.RecordBatch, i: int, tid: str, seq: int, t: int) -> Crop | None:
-    """Row ``i`` of a stored ``rois`` batch as a Crop (a copy), None (logged) when its pixels do not fit."""
-    w, h, c = (int(b.column(n)[i].as_py()) for n in ("w", "h", "channels"))
-    dtype = {"uint8": np.uint8, "uint16": np.dtype("<u2")}.get(str(b.column("dtype")[i].as_py()))
-    raw = b.column("pixels")[i].as_py()
-    if dtype is None or raw is None or len(raw) != w * h * max(c, 1) * np.dtype(dtype).itemsize:
-        log.warning("replay: stored crop of %s at seq %d has a bad size or dtype; skipped", tid, seq)
+    """Row ``i`` of a stored ``crops`` batch as a Crop, None (logged) when its PNG is bad or disagrees with its
+    stored size or dtype."""
+    w, h = (int(b.column(n)[i].as_py()) for n in ("w", "h"))
+    dtype = str(b.column("dtype")[i].as_py())
+    raw = b.column("png")[i].as_py()
+    try:
+        px = decode_png(raw or b"")
+    except ValueError as exc:
+        log.warning("replay: stored crop of %s at seq %d is not a readable PNG (%s); skipped", tid, seq, exc)
         return None
-    px = np.frombuffer(raw, dtype=dtype).reshape((h, w) if c <= 1 else (h, w, c)).copy()
+    if px.shape[:2] != (h, w) or px.dtype.name != dtype:
+        log.warning("replay: stored crop of %s at seq %d is %s %s, not %dx%d %s; skipped",
+                    tid, seq, px.shape, px.dtype, h, w, dtype)  # fmt: skip
+        return None
     return Crop(seq, t, tid, int(b.column("x0")[i].as_py()), int(b.column("y0")[i].as_py()), px)
 
 

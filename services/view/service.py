@@ -165,8 +165,11 @@ def run(args: argparse.Namespace) -> int:
             drawn = {tid: c for tid, c in corners.items() if obs.targets[tid].usable}
             rec.log_corners(obs.seq, obs.t_capture_ns, drawn, status, scale["s"], quality=quality)
             for crop, xy, st in matcher.on_corners(obs.seq, corners, status):
+                t = obs.targets.get(crop.target_id)
                 try:
-                    rec.log_crop(crop, None if xy is None else np.asarray(xy), st)
+                    rec.log_crop(
+                        crop, None if xy is None else np.asarray(xy), st, angles_rad=None if t is None else t.angles_rad
+                    )
                 except ViewInputError as exc:
                     log.warning("crop of %s at seq %d not shown: %s", crop.target_id, crop.seq, exc)
 
