@@ -9,6 +9,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
+from dataclasses import replace
 from types import FrameType, TracebackType
 from typing import Any, Self
 
@@ -267,7 +268,13 @@ class Service:
 
     def event(self, kind: str, subject: str, message: str, severity: str = "info", seq: int = -1) -> None:
         """Publish one ``events`` record (from the worker thread; other threads queue it)."""
-        ev = messages.Event(kind, subject, message, severity, seq, time.time_ns())
+        self.publish_event(messages.Event(kind, subject, message, severity, seq, time.time_ns()))
+
+    def publish_event(self, ev: messages.Event) -> None:
+        """Publish one whole ``events`` row, e.g. an alarm transition with its alarm fields
+        (bridgecam.compensate.alarms.AlarmEvent.event); ``t_ns == 0`` is stamped now."""
+        if not ev.t_ns:
+            ev = replace(ev, t_ns=time.time_ns())
         if threading.current_thread() is self._worker_thread:
             self._publish_events([ev])
         else:
