@@ -529,6 +529,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--frames", type=int, default=90, help="(--synthetic) frames of the recording (30 fps)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    # a SIGTERM (a test's timeout) unwinds like Ctrl-C, so the browser and the viewer server are stopped too
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     silent = list(args.silent_target)
     if args.synthetic:
         rrd = args.synthetic

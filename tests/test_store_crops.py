@@ -12,6 +12,7 @@ import pytest
 
 from bridgecam.schemas import messages
 from bridgecam.schemas.png import decode_png, encode_png
+from bridgecam.schemas.types import FrameObservations, TargetObservation, TargetStatus
 from bridgecam.store.crops import CropKeeper
 from bridgecam.view.crops import Crop, overlay
 
@@ -57,33 +58,48 @@ def test_png_decoder_rejects_what_it_did_not_write() -> None:
         encode_png(np.zeros((2, 2), np.float32))
 
 
-def _roi(seq: int, t_ns: int, sizes: dict[str, tuple[int, int]]) -> object:
-    rng = np.random.default_rng(seq)
-    crops = [
-        messages.RoiCrop(tid, 100 * k, 50, rng.integers(0, 4096, (h, w), dtype=np.uint16))
-        for k, (tid, (h, w)) in enumerate(sizes.items())
-    ]
-    return messages.roi_batch(crops, seq, t_ns, "cap", 4096, 2160), crops
+def _corners(seq: int, t_ns: int, where: dict[str, tuple[float, float]]) -> object:
+    obs = FrameObservations(seq, t_ns, {
+        tid: TargetObservation(tid, TargetStatus.OK, np.array([[x, y], [x + 60.0, y]])) for tid, (x, y) in where.items()
+    })  # fmt: skip
+    return messages.corners_table(obs, "b01", "cam0")
 
 
-def test_crop_keeper_keeps_a_few_per_second_per_target_losslessly_and_skips_search_regions() -> None:
-    keeper = CropKeeper(rate_hz=2.0, max_side_px=256)
+def test_crop_keeper_keeps_a_few_per_second_per_target_losslessly_from_capture_regions() -> None:
+    """Capture sends merged regions named r0, r1, ...: each known target is cut out of the region that holds it,
+    a few times a second, losslessly; a region with no known target in it (a search region) is never kept."""
+    keeper = CropKeeper(rate_hz=2.0)
+    where = {"M1": (140.0, 120.0), "M2": (1040.0, 130.0)}  # 60 px apart: R = min(24, 27, 24) = 24, margin 8
     kept: dict[str, list[int]] = {}
     for seq in range(60):  # 2 s at 30 fps
-        batch, crops = _roi(seq, 1_000_000_000 + seq * 33_333_333, {"M1": (40, 90), "M2": (30, 60), "S": (600, 900)})
-        out = keeper.take(batch, "b01", "cam0")
+        t = 1_000_000_000 + seq * 33_333_333
+        rng = np.random.default_rng(seq)
+        regions = [(60, 40, 300, 200), (950, 60, 250, 160), (2000, 1000, 900, 600)]
+        crops = [
+            messages.RoiCrop(f"r{k}", x0, y0, rng.integers(0, 4096, (h, w), dtype=np.uint16))
+            for k, (x0, y0, w, h) in enumerate(regions)
+        ]
+        if seq == 0:  # no corners yet: nothing is known to cut
+            assert keeper.take(messages.roi_batch(crops, seq, t, "cap", 4096, 2160), "b01", "cam0") is None
+        keeper.on_corners(_corners(seq, t, where))
+        out = keeper.take(messages.roi_batch(crops, seq, t, "cap", 4096, 2160), "b01", "cam0")
         if out is None:
             continue
         assert out.schema.equals(messages.TARGET_CROP, check_metadata=True)
         for row in out.to_pylist():
             kept.setdefault(row["target_id"], []).append(row["seq"])
-            src = next(c for c in crops if c.target_id == row["target_id"])
-            assert (row["bridge"], row["camera"], row["x0"], row["y0"]) == ("b01", "cam0", src.x0, src.y0)
-            assert (row["w"], row["h"], row["dtype"]) == (src.w, src.h, "uint16")
-            np.testing.assert_array_equal(decode_png(row["png"]), src.pixels)
+            x, y = where[row["target_id"]]
+            # the two corner windows plus the margin: 24 + 8 px around both corners
+            assert (row["x0"], row["y0"]) == (round(x) - 32, round(y) - 32)
+            assert (row["w"], row["h"], row["dtype"]) == (60 + 65, 65, "uint16")
+            src = next(c for c in crops if c.x0 <= row["x0"] < c.x0 + c.w and c.y0 <= row["y0"] < c.y0 + c.h)
+            expect = src.pixels[
+                row["y0"] - src.y0 : row["y0"] - src.y0 + 65, row["x0"] - src.x0 : row["x0"] - src.x0 + 125
+            ]
+            np.testing.assert_array_equal(decode_png(row["png"]), expect)
     # 2 Hz of capture time per target: frame 15 is 499,999,995 ns after frame 0, frame 16 the first due
     assert kept == {"M1": [0, 16, 32, 48], "M2": [0, 16, 32, 48]}
-    assert keeper.skipped_large == 4 and keeper.kept == 8  # the 900 x 600 search region is never kept
+    assert keeper.kept == 8
     with pytest.raises(ValueError):
         CropKeeper(rate_hz=0)
 
@@ -110,3 +126,22 @@ def test_overlay_draws_both_fitted_edges_through_each_corner_across_its_window()
     plain = overlay(crop, corners)
     assert plain is not None and not plain.fitted_edges and plain.edges_xy.shape == (1, 2, 2)
     assert plain.edges_xy[0][:, 0].tolist() == [0.0, 160.0]
+
+
+def test_live_view_cuts_each_target_out_of_capture_regions_named_r0_r1() -> None:
+    from bridgecam.view.crops import CropMatcher
+
+    m = CropMatcher(rate_hz=4.0, margin_px=8)
+    img = np.random.default_rng(0).integers(0, 255, (400, 1400), dtype=np.uint8)
+    regions = [(60, 40, 300, 200), (950, 60, 250, 160)]
+    rois = [(f"r{k}", x0, y0, img[y0 : y0 + h, x0 : x0 + w]) for k, (x0, y0, w, h) in enumerate(regions)]
+    corners = {"M1": np.array([[140.0, 120.0], [200.0, 120.0]]), "M2": np.array([[1040.0, 130.0], [1100.0, 130.0]])}
+    assert m.on_rois(0, 0, (400, 1400), rois) == 0  # nothing known yet
+    m.on_corners(0, corners, {"M1": "ok", "M2": "ok"})
+    assert m.on_rois(1, 10, (400, 1400), rois) == 2
+    out = {c.target_id: (c, xy) for c, xy, _ in m.on_corners(1, corners, {"M1": "ok", "M2": "ok"})}
+    assert set(out) == {"M1", "M2"}
+    for tid, (crop, xy) in out.items():
+        assert (crop.x0, crop.y0) == (round(corners[tid][0, 0]) - 32, round(corners[tid][0, 1]) - 32)
+        np.testing.assert_array_equal(crop.pixels, img[crop.y0 : crop.y0 + 65, crop.x0 : crop.x0 + 125])
+        np.testing.assert_array_equal(xy, corners[tid])

@@ -18,7 +18,7 @@ import pytest
 import rerun as rr
 
 from bridgecam.schemas import messages
-from bridgecam.schemas.types import TargetStatus
+from bridgecam.schemas.types import FrameObservations, TargetObservation, TargetStatus
 from bridgecam.store.crops import CropKeeper
 from bridgecam.store.parquet_sink import ParquetSink
 from bridgecam.view.paths import CameraPaths
@@ -154,6 +154,13 @@ def write_lake(root: Path, n_frames: int, *, pixels: bool, cameras: tuple[str, .
                         c = _corner_xy(k, s)
                         px = rng.integers(40 + k, 60 + k, (30, 140), dtype=np.uint8)
                         crops.append(messages.RoiCrop(tid, int(c[0, 0]) - 20, 385, px))
+                    obs = FrameObservations(s, int(t[s]), {
+                        tid: TargetObservation(tid, TargetStatus.OK, _corner_xy(k, s)) for k, (tid, _) in enumerate(tids)
+                    })  # fmt: skip
+                    keeper.on_corners(messages.corners_table(obs, "b01", cam))
+                    crops = [
+                        messages.RoiCrop(f"r{k}", c.x0, c.y0, c.pixels) for k, c in enumerate(crops)
+                    ]  # capture's ids
                     kept = keeper.take(messages.roi_batch(crops, s, int(t[s]), "cap", 1920, 1080), "b01", cam)
                     assert kept is not None and kept.num_rows == n
                     crops_rows.append(pa.Table.from_batches([kept]))

@@ -236,16 +236,20 @@ def run(args: argparse.Namespace) -> int:
     streams = [s for s in args.streams.split(",") if s]
     bridge, camera = site.bridge, site.camera.id
 
+    keeper = CropKeeper(args.crop_rate_hz, args.crop_max_side_px) if args.crop_rate_hz > 0 else None
+
     with make_service("store", site, args) as svc:
         for stream in streams:
             key = svc.keys.health() if stream == "health" else None
 
             def on_msg(msg: Message, stream: str = stream) -> None:
                 store.append(stream, logical_source(bridge, camera, msg), msg.batch)
+                if keeper is not None and stream == "corners":
+                    keeper.on_corners(msg.batch)  # where each target is, for the crops
 
             svc.subscribe(stream, on_msg, key=key)
-        if args.crop_rate_hz > 0:
-            _keep_crops(svc, store, bridge, camera, CropKeeper(args.crop_rate_hz, args.crop_max_side_px))
+        if keeper is not None and "corners" in streams:
+            _keep_crops(svc, store, bridge, camera, keeper)
         store.start_committing(args.commit_s, args.compact_s)
         svc.on_stop(store.close)
         _serve_history(svc, root, fs, bridge, camera, store)
@@ -255,7 +259,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _keep_crops(svc: Service, store: Store, bridge: str, camera: str, keeper: CropKeeper) -> None:
-    """Journal decimated per-target crops of capture's ``rois`` as the ``crops`` stream (bridgecam.store.crops).
+    """Journal decimated per-target crops of capture's ``rois`` as the ``crops`` stream (bridgecam.store.crops);
+    the keeper learns where the targets are from the ``corners`` this store journals.
 
     Best effort, like the view: a ring inbox that drops its oldest message rather than pushing back on the
     frames; a crop batch whose pixels do not match its header is counted and logged, never stored."""

@@ -242,8 +242,7 @@ class CropMatcher:
     margin_px
         Margin around the two corner windows when cutting from a full frame or from an oversized ROI.
     max_side_px
-        A ROI crop larger than this on either side (a search region, or the whole frame of a target never
-        acquired) is cut down around the target's last fitted corners, or skipped when there are none.
+        Kept for compatibility; every crop is now cut around the target's last fitted corners.
     """
 
     def __init__(
@@ -277,22 +276,35 @@ class CropMatcher:
         frame_hw: tuple[int, int],
         crops: Sequence[tuple[str, int, int, NDArray[Any]]],
     ) -> int:
-        """Offer one frame's ROI crops ``(target_id, x0, y0, pixels)``; returns how many were kept (copied)."""
+        """Offer one frame's ROI crops ``(roi_id, x0, y0, pixels)``; returns how many were kept (copied).
+
+        Capture names its regions ``r0, r1, …`` after merging the regions detect asked for (one region may hold
+        several targets), so a crop is not a target's: each target whose corners are known and that is due is cut
+        (its corner windows plus ``margin_px``) out of the crop that overlaps its region most, clipped to it.
+        """
         kept = 0
-        for tid, x0, y0, px in crops:
+        for tid in list(self._last):
             if not self.pending.wants(tid, t_capture_ns):
                 continue
-            h, w = px.shape[:2]
-            if max(h, w) <= self.max_side_px:
-                cx0, cy0, pixels = int(x0), int(y0), np.array(px, copy=True)
-            else:
-                region = self._region(tid, frame_hw)
-                cut = None if region is None else cut_region(px, int(x0), int(y0), region)
-                if cut is None or region is None:
-                    self.skipped += 1
-                    continue
-                cx0, cy0, pixels = max(region[0], int(x0)), max(region[1], int(y0)), cut
-            kept += self.pending.offer(Crop(int(seq), int(t_capture_ns), tid, cx0, cy0, pixels))
+            region = self._region(tid, frame_hw)
+            best, best_area = None, 0
+            for _rid, x0, y0, px in crops if region is not None else ():
+                assert region is not None
+                h, w = px.shape[:2]
+                ow = min(region[0] + region[2], int(x0) + w) - max(region[0], int(x0))
+                oh = min(region[1] + region[3], int(y0) + h) - max(region[1], int(y0))
+                if ow > 0 and oh > 0 and ow * oh > best_area:
+                    best, best_area = (int(x0), int(y0), px), ow * oh
+            if best is None or region is None:
+                self.skipped += 1
+                continue
+            x0, y0, px = best
+            cut = cut_region(px, x0, y0, region)
+            if cut is None:
+                self.skipped += 1
+                continue
+            cx0, cy0 = max(region[0], x0), max(region[1], y0)
+            kept += self.pending.offer(Crop(int(seq), int(t_capture_ns), tid, cx0, cy0, cut))
         return kept
 
     def on_frame(self, seq: int, t_capture_ns: int, image: NDArray[Any]) -> int:
