@@ -171,21 +171,28 @@ def synthetic_recording(path: Path, n_frames: int = 90, silent: Sequence[str] = 
 
 def cameras_of(rrd: Path) -> list[tuple[str, str, list[str], list[str]]]:
     """``(bridge, camera, targets, units)`` of every camera in a recording, in first-seen order (from its
-    ``bridge/<b>/camera/<c>/target/<t>/…`` and ``…/unit/<u>/…`` entities; the static site document lists the
-    targets first, in site order)."""
+    ``bridge/<b>/camera/<c>/target/<t>/…`` and ``…/unit/<u>/…`` entities; the targets in site order, the
+    blueprint's, from the camera's static site document)."""
     import rerun as rr
 
     cams: dict[tuple[str, str], tuple[list[str], list[str]]] = {}
+    in_site_order: dict[tuple[str, str], list[str]] = {}
     for ch in rr.chunk.RrdReader(rrd).store().stream():
         parts = ch.entity_path.strip("/").split("/")
         if len(parts) < 4 or parts[0] != "bridge" or parts[2] != "camera":
             continue
         targets, units = cams.setdefault((parts[1], parts[3]), ([], []))
+        if len(parts) == 5 and parts[4] == "site":  # the static site document: "| T1 | reference |" rows
+            rb = ch.to_record_batch()
+            for text in rb.column("TextDocument:text").to_pylist() if "TextDocument:text" in rb.schema.names else []:
+                rows = [r.strip("|").split("|") for r in "".join(text or []).splitlines() if r.startswith("| ")]
+                ids = [r[0].strip() for r in rows if len(r) >= 2 and r[0].strip() not in ("target", "---")]
+                in_site_order[(parts[1], parts[3])] = ids
         if len(parts) >= 6 and parts[4] == "target" and parts[5] not in targets:
             targets.append(parts[5])
         if len(parts) >= 6 and parts[4] == "unit" and parts[5] not in units:
             units.append(parts[5])
-    return [(b, c, t, u) for (b, c), (t, u) in cams.items()]
+    return [(b, c, in_site_order.get((b, c)) or t, u) for (b, c), (t, u) in cams.items()]
 
 
 # --------------------------------------------------------------------------------------------- screenshot

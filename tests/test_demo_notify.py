@@ -4,13 +4,16 @@ stored say it should; the demo's store also keeps per-target crops that `bridgec
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
 from collections import Counter
+from collections.abc import Iterator
 from pathlib import Path
 
 import pyarrow.dataset as ds
+import pytest
 import rerun as rr
 from notify_servers import WebhookServer, wait_until
 
@@ -20,7 +23,7 @@ from bridgecam.schemas.site import load_site
 
 PY = sys.executable
 ENV = {**os.environ, "CI": "1"}
-SECONDS = "4"  # the smallest demo whose alarm target raises alarms (its rate alarm fires within the first second)
+SECONDS = "4"  # the smallest demo whose alarm target raises an alarm (measured: |d| = 4.2 mm > 4 mm at about 3 s)
 
 
 def _bc(*args: str, timeout: float = 1500) -> subprocess.CompletedProcess[str]:
@@ -29,36 +32,45 @@ def _bc(*args: str, timeout: float = 1500) -> subprocess.CompletedProcess[str]:
     )
 
 
-def test_every_alarm_of_the_demo_reaches_the_webhook_once_and_crops_are_kept(tmp_path: Path) -> None:
-    out = tmp_path / "demo"
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Path, WebhookServer, str]]:
+    """One short demo with a webhook receiver, shared by the tests below (the server stays up for them)."""
+    out = tmp_path_factory.mktemp("demo") / "demo"
     with WebhookServer() as hook:
         p = _bc("demo", "--seconds", SECONDS, "--out", str(out), "--notify-webhook", hook.url)
         # the demo ran to its end (its exit code also counts frames lost, which tests/test_integration.py checks)
         assert "frames processed" in p.stdout, (p.stdout[-3000:], p.stderr[-3000:])
-        site = load_site(out / "site.toml")
-        (alarm,) = site.alarms
-        table = ds.dataset(out / "store" / "stream=events", format="parquet", partitioning="hive").to_table()
-        events = sorted(
-            (
-                e
-                for b in table.to_batches()
-                for e in messages.events_from_table(messages.upgrade(b, "events"))
-                if e.subject == alarm.target and (e.alarm or e.kind in RAISE_KINDS or e.kind == CLEAR_KIND)
-            ),
-            key=lambda e: e.t_ns,
-        )
-        raised = [e for e in events if e.alarm == "raised" or e.kind in RAISE_KINDS]
-        assert raised, f"the {SECONDS} s demo raised no alarm on {alarm.target}: {p.stdout[-2000:]}"
-        # events v2 name the alarm (once compensate publishes AlarmEvent.event rows; older ones go by kind)
-        assert all(e.alarm_kind in ("displacement", "rate") and e.alarm_threshold > 0 for e in events if e.alarm)
-        # what the stored events call for, by the notify core's own rules (an episode per alarm, one clearing)
-        expected = Counter(
-            (n.type, n.episode)
-            for n in EpisodeBook().on_events(events, site.bridge, site.camera.id)
-            if n.type in ("raised", "cleared")
-        )
-        wait_until(lambda: len(hook.bodies()) >= sum(expected.values()), 60, "the webhook deliveries")
-        got = Counter((b["type"], b["episode"]) for b in hook.bodies() if b["target"] == alarm.target)
+        yield out, hook, p.stdout
+
+
+def test_every_alarm_of_the_demo_reaches_the_webhook_once_and_crops_are_kept(
+    demo: tuple[Path, WebhookServer, str], tmp_path: Path
+) -> None:
+    out, hook, stdout = demo
+    site = load_site(out / "site.toml")
+    (alarm,) = site.alarms
+    table = ds.dataset(out / "store" / "stream=events", format="parquet", partitioning="hive").to_table()
+    events = sorted(
+        (
+            e
+            for b in table.to_batches()
+            for e in messages.events_from_table(messages.upgrade(b, "events"))
+            if e.subject == alarm.target and (e.alarm or e.kind in RAISE_KINDS or e.kind == CLEAR_KIND)
+        ),
+        key=lambda e: e.t_ns,
+    )
+    raised = [e for e in events if e.alarm == "raised" or e.kind in RAISE_KINDS]
+    assert raised, f"the {SECONDS} s demo raised no alarm on {alarm.target}: {stdout[-2000:]}"
+    # events v2 name the alarm (once compensate publishes AlarmEvent.event rows; older ones go by kind)
+    assert all(e.alarm_kind in ("displacement", "rate") and e.alarm_threshold > 0 for e in events if e.alarm)
+    # what the stored events call for, by the notify core's own rules (an episode per alarm, one clearing)
+    expected = Counter(
+        (n.type, n.episode)
+        for n in EpisodeBook().on_events(events, site.bridge, site.camera.id)
+        if n.type in ("raised", "cleared")
+    )
+    wait_until(lambda: len(hook.bodies()) >= sum(expected.values()), 60, "the webhook deliveries")
+    got = Counter((b["type"], b["episode"]) for b in hook.bodies() if b["target"] == alarm.target)
     assert got == expected  # every alarm once, every clearing once, nothing twice
     assert all(n == 1 for n in got.values())
     assert {b["alarm"] for b in hook.bodies() if b["type"] == "raised"} <= {"displacement", "rate"}
@@ -79,3 +91,25 @@ def test_every_alarm_of_the_demo_reaches_the_webhook_once_and_crops_are_kept(tmp
         if ch.entity_path.endswith("/crop") and "Image:buffer" in ch.to_record_batch().schema.names
     }
     assert len(crop_entities) == len(site.targets)
+
+
+def test_every_view_of_the_demo_recording_renders_in_headless_chromium(
+    demo: tuple[Path, WebhookServer, str], tmp_path: Path
+) -> None:
+    """The web viewer's screenshot of the demo's own recording (bench/view_screenshots.py, its own blueprint):
+    every view present and drawn, the crops with their fit included (tests/test_view_screenshots.py shows the
+    check failing on views that have no data)."""
+    out, _, _ = demo
+    res_path = tmp_path / "result.json"
+    cmd = [
+        PY, str(Path(__file__).resolve().parents[1] / "bench" / "view_screenshots.py"),
+        "--rrd", str(out / "bridgecam.rrd"), "--window", "1200x900", "--out", str(res_path),
+    ]  # fmt: skip
+    p = subprocess.run(cmd, capture_output=True, text=True, env=ENV, timeout=1200)
+    assert res_path.exists(), p.stderr[-3000:]
+    res = json.loads(res_path.read_text())
+    site = load_site(out / "site.toml")
+    assert res["targets"] == [t.id for t in site.targets]
+    missing = [v["view"] for v in res["views"] if not v["rendered"]]
+    assert not missing and p.returncode == 0, (missing, p.stdout[-3000:])
+    assert len(res["views"]) == 5 + 4 * len(site.targets)
