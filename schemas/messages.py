@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 from numpy.typing import NDArray
 
 from bridgecam.schemas.errors import MessageError
@@ -310,15 +311,19 @@ def upgrade(batch: pa.RecordBatch, name: str | None = None) -> pa.RecordBatch:
     if name not in SCHEMAS:
         raise ValueError(f"unknown schema {name!r}")
     target = SCHEMAS[name]
-    if batch.schema.equals(target, check_metadata=True):
+    if batch.schema.equals(target, check_metadata=True) and not any(c.null_count for c in batch.columns):
         return batch
     names = set(batch.schema.names)
     n = batch.num_rows
     cols = []
     for f in target:
+        appended = any(f.name not in old.names for (nm, _), old in LEGACY_SCHEMAS.items() if nm == name)
         if f.name in names:
-            cols.append(batch.column(f.name).cast(f.type))
-        elif any(f.name not in old.names for (nm, _), old in LEGACY_SCHEMAS.items() if nm == name):
+            col = batch.column(f.name).cast(f.type)
+            if appended and col.null_count:  # rows of older files read together with newer ones (a dataset)
+                col = pc.if_else(pc.is_null(col), _default_column(f.type, n), col)
+            cols.append(col)
+        elif appended:
             cols.append(_default_column(f.type, n))
         else:
             raise ValueError(f"{name} batch lacks field {f.name!r}")

@@ -388,3 +388,15 @@ def test_upgrade_rejects_a_batch_missing_an_original_field() -> None:
     with pytest.raises(ValueError, match="lacks field 'message'"):
         m.upgrade(batch, "events")
     assert "message" in old.names
+
+
+def test_upgrade_fills_the_new_fields_of_older_rows_read_together_with_newer_ones() -> None:
+    new = m.events_table([m.Event("k", "s", "m", t_ns=1, alarm="raised", alarm_kind="rate")], "b", "c", "svc")
+    old = _as_version_1(m.events_table([m.Event("k", "s", "m", t_ns=2)], "b", "c", "svc"), "events")
+    both = pa.concat_tables(
+        [pa.Table.from_batches([new]), pa.Table.from_batches([old])], promote_options="permissive"
+    ).combine_chunks()
+    up = m.upgrade(both.to_batches()[0], "events")
+    assert up.column("alarm").to_pylist() == ["raised", ""]
+    assert up.column("alarm_threshold").null_count == 0
+    assert codec.decode(codec.encode(up)).batch.num_rows == 2

@@ -204,6 +204,8 @@ def history_batches(root: str, fs: Any, bridge: str, camera: str, params: dict[s
     for batch in source:
         if batch.num_rows == 0:
             continue
+        # files written before a schema's newer version lack its new fields: upgraded to the current schema
+        batch = messages.upgrade(batch.combine_chunks() if isinstance(batch, pa.Table) else batch, stream)
         table = pa.Table.from_batches([batch]).select([f.name for f in schema]).cast(schema)
         yield from table.combine_chunks().to_batches(max_chunksize=REPLY_ROWS)
         sent = True
