@@ -268,7 +268,11 @@ class Service:
 
     def event(self, kind: str, subject: str, message: str, severity: str = "info", seq: int = -1) -> None:
         """Publish one ``events`` record (from the worker thread; other threads queue it)."""
-        self.publish_event(messages.Event(kind, subject, message, severity, seq, time.time_ns()))
+        ev = messages.Event(kind, subject, message, severity, seq, time.time_ns())
+        if threading.current_thread() is self._worker_thread:
+            self._publish_events([ev])
+        else:
+            self._pending_events.append(ev)
 
     def publish_event(self, ev: messages.Event) -> None:
         """Publish one whole ``events`` row, e.g. an alarm transition with its alarm fields
