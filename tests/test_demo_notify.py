@@ -22,6 +22,7 @@ from bridgecam.schemas import messages
 from bridgecam.schemas.site import load_site
 
 PY = sys.executable
+pytestmark = pytest.mark.timeout(2400)  # a demo plus a browser on a software renderer: minutes
 ENV = {**os.environ, "CI": "1"}
 SECONDS = "4"  # the smallest demo whose alarm target raises an alarm (measured: |d| = 4.2 mm > 4 mm at about 3 s)
 

@@ -13,7 +13,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 REPO = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.timeout(1500)  # a browser on a software renderer: minutes on a busy machine
 
 
 def test_every_view_of_the_blueprint_renders_in_headless_chromium(tmp_path: Path) -> None:
