@@ -138,8 +138,8 @@ def run(args: argparse.Namespace) -> int:
             for d in res.displacements:
                 if d.method != comp.primary:
                     continue
-                for kind, severity, subject, text in alarms.update(d):
-                    svc.event(kind, subject, text, severity=severity, seq=res.seq, t_ns=res.t_capture_ns)
+                for a in alarms.update(d):  # alarm transitions with their alarm fields (events v2)
+                    svc.publish_event(a.event(seq=res.seq, t_ns=res.t_capture_ns))
 
         _Rebaseliner(svc, comp)
         svc.subscribe("corners", on_corners)
