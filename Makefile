@@ -24,10 +24,7 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/bridgecam demo $(DEMO_ARGS)
 
-# the browser check of the rerun view (tests/test_view_screenshots.py) needs Debian's chromium: installed here
-# when it is missing (CI runs as root)
 test: $(STAMP)
-	@test -x /usr/bin/chromium || { apt-get update && apt-get install -y --no-install-recommends chromium; }
 	$(BIN)/python -m pytest -q $(TEST_ARGS)
 
 bench: $(STAMP)

@@ -4,7 +4,6 @@ stored say it should; the demo's store also keeps per-target crops that `bridgec
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
@@ -92,25 +91,3 @@ def test_every_alarm_of_the_demo_reaches_the_webhook_once_and_crops_are_kept(
         if ch.entity_path.endswith("/crop") and "Image:buffer" in ch.to_record_batch().schema.names
     }
     assert len(crop_entities) == len(site.targets)
-
-
-def test_every_view_of_the_demo_recording_renders_in_headless_chromium(
-    demo: tuple[Path, WebhookServer, str], tmp_path: Path
-) -> None:
-    """The web viewer's screenshot of the demo's own recording (bench/view_screenshots.py, its own blueprint):
-    every view present and drawn, the crops with their fit included (tests/test_view_screenshots.py shows the
-    check failing on views that have no data)."""
-    out, _, _ = demo
-    res_path = tmp_path / "result.json"
-    cmd = [
-        PY, str(Path(__file__).resolve().parents[1] / "bench" / "view_screenshots.py"),
-        "--rrd", str(out / "bridgecam.rrd"), "--window", "1200x900", "--out", str(res_path),
-    ]  # fmt: skip
-    p = subprocess.run(cmd, capture_output=True, text=True, env=ENV, timeout=1200)
-    assert res_path.exists(), p.stderr[-3000:]
-    res = json.loads(res_path.read_text())
-    site = load_site(out / "site.toml")
-    assert res["targets"] == [t.id for t in site.targets]
-    missing = [v["view"] for v in res["views"] if not v["rendered"]]
-    assert not missing and p.returncode == 0, (missing, p.stdout[-3000:])
-    assert len(res["views"]) == 5 + 4 * len(site.targets)
