@@ -87,6 +87,12 @@ def make(name: str, endpoint: str, **kw: object) -> Service:
 # ------------------------------------------------------------------------------------------ pure parts
 
 
+def test_an_advanced_stream_caches_far_more_than_a_consumer_can_hold_in_its_inbox() -> None:
+    for name, q in QOS.items():
+        if q.advanced and q.inbox == "fifo" and name != "roi_requests":  # requests: only the latest one matters
+            assert q.cache_samples >= 4 * q.capacity, name
+
+
 def test_qos_never_mixes_block_and_drop_on_one_priority() -> None:
     """DESIGN.md rule 1: a BLOCK message can stall same-priority DROP traffic for seconds (zenoh#2584)."""
     by_priority: dict[str, set[str]] = {}  # zenoh enums are not hashable: key by name

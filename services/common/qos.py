@@ -47,8 +47,13 @@ _RECORDS = StreamQos(
     advanced=True,
     cache_samples=1024,
     inbox="fifo",
-    capacity=1024,
+    capacity=256,
 )
+"""Records: a restarted consumer recovers from the producer's cache what its predecessor had received but not
+handled, so the cache must hold the whole backlog a consumer can have in flight — its inbox, what Zenoh buffers
+on the way (BLOCK stops the producer once these are full) and what is published while it restarts. The inbox is
+therefore a quarter of the cache (tested); with the two equal, a compensate killed with a full inbox lost frames
+older than the cache."""
 
 QOS: dict[str, StreamQos] = {
     # frames and ROI frames: a bounded FIFO that pushes back on capture (BLOCK) so no accepted frame is dropped;
