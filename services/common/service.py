@@ -70,8 +70,12 @@ class Service:
         max_consecutive_failures: int = 1000,
         drain_timeout_s: float = 2.0,
         reject_log_period_s: float = 5.0,
+        announce_on_run: bool = False,
     ) -> None:
         self.name = validate_id(name, "service")
+        # True: the liveliness token ("ready") is declared when :meth:`run` starts, after every subscription of
+        # the service exists, so a producer that waits for it loses nothing to a subscriber not yet declared
+        self.announce_on_run = announce_on_run
         self.instance = validate_id(instance or default_instance(), "instance")
         self.keys = keys
         self.conf = conf
@@ -131,7 +135,8 @@ class Service:
             self._session = zenoh.open(self.conf)
         except Exception as exc:
             raise ServiceError(f"{self.source}: cannot open zenoh session: {exc}") from None
-        self._token = self.session.liveliness().declare_token(self.keys.live(self.name, self.instance))
+        if not self.announce_on_run:
+            self._announce()
         self._health_pub = self.publisher("health", key=self.keys.health(self.name))
         self._events_pub = self.publisher("events")
         log.info(
@@ -295,6 +300,9 @@ class Service:
 
     _worker_thread: threading.Thread | None = None
 
+    def _announce(self) -> None:
+        self._token = self.session.liveliness().declare_token(self.keys.live(self.name, self.instance))
+
     def run(self, loop: Callable[[], bool | None] | None = None) -> int:
         """Run the worker on this thread until stopped; returns the exit code.
 
@@ -303,6 +311,8 @@ class Service:
         ``run`` is called on the main thread.
         """
         self._worker_thread = threading.current_thread()
+        if self._token is None:
+            self._announce()  # announce_on_run: every subscription is declared by now
         restore = self._install_signals()
         self._health_thread = threading.Thread(target=self._health_loop, name="health", daemon=True)
         self._health_thread.start()

@@ -38,4 +38,5 @@ def make_service(name: str, site: SiteConfig, args: argparse.Namespace) -> Servi
         zenoh_config(args),
         instance=args.instance,
         health_period_s=args.health_period_s,
+        announce_on_run=True,  # ready = subscribed: the token comes when the service starts running
     )
