@@ -24,8 +24,14 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/bridgecam demo $(DEMO_ARGS)
 
+# the browser check of the rerun view (tests/test_demo_notify.py) needs Debian's chromium: installed here when it
+# is missing (CI runs as root; elsewhere through sudo)
+SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
+
 test: $(STAMP)
-	$(BIN)/python -m pytest -q $(TEST_ARGS)
+	@command -v chromium >/dev/null || { $(SUDO) apt-get update -qq && \
+		DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq --no-install-recommends chromium; }
+	$(BIN)/python -m pytest -q --durations=25 $(TEST_ARGS)
 
 bench: $(STAMP)
 	$(BIN)/python -m pip install --quiet -r bench/requirements.txt

@@ -59,6 +59,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "finished and nothing more arrives; a busy machine is slow, not broken)",
     )
     p.add_argument("--notify-webhook", metavar="URL", default=None, help="also run notify, alarms POSTed to URL")
+    p.add_argument(
+        "--notify-smtp", metavar="HOST:PORT", default=None, help="also run notify, alarms e-mailed through this "
+        "SMTP server (to --notify-email)"
+    )  # fmt: skip
+    p.add_argument("--notify-email", metavar="ADDRESS", default="operator@localhost", help="recipient of the e-mails")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -76,8 +81,16 @@ def run(args: argparse.Namespace) -> int:
     data["detect"] = {**data.get("detect", {}), "roi_margin_px": 24}
     meas = [t.id for t in site.targets if t.role.value == "measuring"]
     data["alarms"] = [{"target": meas[len(meas) // 2], "max_abs_mm": 4.0, "max_rate_mm_per_s": 400.0}] if meas else []
-    if args.notify_webhook:
-        data["notify"] = {"webhooks": [args.notify_webhook], "retry_initial_s": 0.5, "retry_max_s": 4.0}
+    notify = bool(args.notify_webhook or args.notify_smtp)
+    if notify:
+        data["notify"] = {"webhooks": [args.notify_webhook] if args.notify_webhook else [], "retry_initial_s": 0.5,
+                          "retry_max_s": 4.0}  # fmt: skip
+    if args.notify_smtp:
+        host, _, port = args.notify_smtp.rpartition(":")
+        if not host or not port.isdigit():
+            raise SystemExit(f"--notify-smtp wants HOST:PORT, got {args.notify_smtp!r}")
+        data["notify"] |= {"smtp_host": host, "smtp_port": int(port), "smtp_from": "bridgecam-demo@localhost",
+                           "smtp_to": [args.notify_email]}  # fmt: skip
     from bridgecam.schemas.site import parse_site
 
     site = parse_site(data)
@@ -100,7 +113,7 @@ def run(args: argparse.Namespace) -> int:
     if args.web:
         extra["view"] = ["--web-port", str(args.web_port)]
     specs = service_specs(str(site_path), endpoint, ns, out / "logs", extra)
-    if args.notify_webhook:  # alarms to a person: bridgecam notify, its state beside the demo's data
+    if notify:  # alarms to a person: bridgecam notify, its state beside the demo's data
         argv = bridgecam_argv("notify", str(site_path), "--connect", endpoint, "--state-dir", str(out / "notify"))
         specs.append(ServiceSpec("notify", argv, stop_order=5, log_path=out / "logs" / "notify.log"))
     print(

@@ -59,14 +59,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
-def compensate_state_dir(args: argparse.Namespace) -> str:
-    """compensate's datum folder: ``--state-dir``, else beside a local store root (``<root>/../compensate``),
-    else ``data/compensate``."""
-    given = getattr(args, "state_dir", None)
+def state_dir(args: argparse.Namespace, service: str = "compensate") -> str:
+    """A service's state folder (compensate's datum, capture's frame numbering): ``--state-dir`` (compensate
+    only), else beside a local store root (``<root>/../<service>``), else ``data/<service>``."""
+    given = getattr(args, "state_dir", None) if service == "compensate" else None
     if given:
         return str(given)
     root = str(getattr(args, "root", "") or "")
-    return str(Path(root).parent / "compensate") if root and "://" not in root else "data/compensate"
+    return str(Path(root).parent / service) if root and "://" not in root else f"data/{service}"
 
 
 def service_specs(
@@ -82,9 +82,10 @@ def service_specs(
     per = {
         "store": ["--root", args.root] + (["--s3-endpoint", args.s3_endpoint] if args.s3_endpoint else []),
         "view": ["--sink", args.sink],
-        "compensate": ["--state-dir", compensate_state_dir(args)],
+        "compensate": ["--state-dir", state_dir(args)],
         "detect": [],
-        "capture": (["--roi"] if args.roi else [])
+        "capture": ["--state-dir", state_dir(args, "capture")]
+        + (["--roi"] if args.roi else [])
         + (["--frames", str(args.frames)] if args.frames else [])
         + (["--pace", args.pace] if args.pace else []),
     }

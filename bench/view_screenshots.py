@@ -338,13 +338,18 @@ def screenshot(
     (files / "view.rrd").symlink_to(rrd.resolve())
     http = _CorsFiles(files)
     env = {**os.environ, "CI": "1"}  # no rerun analytics
-    rerun = Path(sys.executable).parent / "rerun"
-    server = subprocess.Popen(
+    import rerun_cli
+
+    from bridgecam.app.supervisor import spawn
+
+    # the viewer binary itself (the `rerun` entry point is a Python wrapper that would outlive a SIGKILL), in its
+    # own process group and killed with this process (PR_SET_PDEATHSIG): a test's timeout leaves no orphan
+    rerun = Path(rerun_cli.__file__).parent / "rerun"
+    server = spawn(
         [str(rerun), "--serve-web", "--web-viewer-port", str(web), http.url("view.rrd")],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
         env=env,
-        start_new_session=True,  # its own group: the Python entry point starts the viewer binary as a child
     )
     browser: subprocess.Popen[bytes] | None = None
     profile = tempfile.mkdtemp(prefix="chromium-")
@@ -362,7 +367,7 @@ def screenshot(
             url,
         ]
         log.info("chromium: %s", " ".join(cmd))
-        browser = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+        browser = spawn(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
         wait_port(devtools, 60)
         pages: list[dict[str, str]] = []
         deadline = time.monotonic() + 60

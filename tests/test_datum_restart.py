@@ -153,6 +153,18 @@ def test_sigkill_of_compensate_past_the_cache_keeps_the_datum_and_a_still_target
     assert len(rows) == len(set(rows)) == N_FRAMES * 4 * len(METHODS)
     assert {r[0] for r in rows} == set(range(N_FRAMES))
 
+    # the state folder lost: the datum comes back from the store's events, the same one
+    recovered = tmp_path / "recovered" / "datum.json"
+    r = _bc(
+        "recover-datum", "--root", str(root), "--bridge", cfg.bridge, "--camera", cfg.camera.id, "--out", str(recovered)
+    )
+    assert r.returncode == 0, r.stderr
+    np.testing.assert_array_equal(read_state(recovered)["u1"].corners_xy_px, datum.corners_xy_px)
+    assert read_state(recovered)["u1"].seqs == datum.seqs
+    again = _bc("recover-datum", "--root", str(root), "--bridge", cfg.bridge, "--camera", cfg.camera.id,
+                "--state-dir", str(tmp_path / "compensate"))  # fmt: skip
+    assert again.returncode == 2 and "exists" in again.stderr  # an existing state file is not overwritten
+
 
 def _bc(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(

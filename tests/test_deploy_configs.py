@@ -30,6 +30,19 @@ JSON5_FILES = [
 SERVICES = ("capture", "detect", "compensate", "store", "view")
 
 
+def test_plain_tcp_listeners_of_the_deploy_configs_are_on_loopback_only() -> None:
+    """Routers listen on loopback unless told otherwise (issue 10, least privilege): a plain TCP listener has no
+    authentication, so only TLS listeners (mutual TLS and ACL) face other hosts."""
+    for path in JSON5_FILES:
+        endpoints = json.loads(zenoh.Config.from_file(str(path)).get_json("listen/endpoints"))
+        assert endpoints, path
+        for ep in endpoints:
+            proto, _, addr = ep.partition("/")
+            assert proto in ("tcp", "tls"), (path, ep)
+            if proto == "tcp":
+                assert addr.startswith(("127.0.0.1:", "[::1]:", "localhost:")), (path, ep)
+
+
 # ---------------------------------------------------------------------------------------------- helpers
 def _set(conf: zenoh.Config, key: str, value: object) -> None:
     conf.insert_json5(key, json.dumps(value))
@@ -92,7 +105,7 @@ def _wait_routed(pub: zenoh.Session, key: str, sink: _Collector, timeout_s: floa
 @pytest.fixture(scope="module")
 def tls_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A throw-away CA and leaf certificates (EC P-256) for localhost / 127.0.0.1."""
-    x509 = pytest.importorskip("cryptography.x509")
+    from cryptography import x509
     from cryptography.hazmat.primitives import hashes, serialization
     from cryptography.hazmat.primitives.asymmetric import ec
     from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
@@ -210,18 +223,16 @@ def test_acl_confines_each_bridge_to_its_own_key_space(tls_router: str, tls_dir:
     ):
         at_central, at_b02 = _Collector(), _Collector()
         with central.declare_subscriber("bridgecam/**", at_central), b02.declare_subscriber("bridgecam/**", at_b02):
-            _wait_routed(b01, "bridgecam/b01/cam0/probe", at_central)
-            _wait_routed(b02, "bridgecam/b02/cam0/probe", at_central)
-            b01.put("bridgecam/b02/cam0/corners", b"forged by b01")  # another bridge's key: denied
-            b01.put("bridgecam/b01/cam0/corners", b"own")
-            b02.put("bridgecam/b02/cam0/displacements", b"own")
-            assert at_central.wait_for(
-                lambda ks: {"bridgecam/b01/cam0/corners", "bridgecam/b02/cam0/displacements"} <= ks
-            )
+            _wait_routed(b01, "bridgecam/b01/cam0/thumbnails", at_central)  # a pier may put what it produces
+            _wait_routed(b02, "bridgecam/b02/cam0/thumbnails", at_central)
+            b01.put("bridgecam/b02/cam0/rois", b"forged by b01")  # another bridge's key: denied
+            b01.put("bridgecam/b01/cam0/rois", b"own")
+            b02.put("bridgecam/b02/cam0/events", b"own")
+            assert at_central.wait_for(lambda ks: {"bridgecam/b01/cam0/rois", "bridgecam/b02/cam0/events"} <= ks)
             # b02 subscribed to everything but only sees its own space; the forged put never arrived anywhere
-            assert "bridgecam/b02/cam0/corners" not in at_central.seen()
+            assert "bridgecam/b02/cam0/rois" not in at_central.seen()
             assert all(k.startswith("bridgecam/b02/") for k in at_b02.seen())
-            assert "bridgecam/b01/cam0/corners" not in at_b02.seen()
+            assert "bridgecam/b01/cam0/rois" not in at_b02.seen()
 
         # liveliness: '@live' is a verbatim chunk, granted explicitly per bridge
         own = b01.liveliness().declare_token("bridgecam/b01/cam0/@live/capture/i1")
@@ -266,7 +277,7 @@ def test_pier_central_split_forwards_rois_not_full_frames(tls_dir: Path) -> None
             detect.declare_subscriber("bridgecam/b01/cam0/*", at_central),
             capture.declare_subscriber("bridgecam/b01/cam0/roi_requests", at_pier),
         ):
-            _wait_routed(capture, "bridgecam/b01/cam0/probe", at_central)
+            _wait_routed(capture, "bridgecam/b01/cam0/events", at_central)
             _wait_routed(detect, "bridgecam/b01/cam0/roi_requests", at_pier)
             block = zenoh.CongestionControl.BLOCK
             capture.put("bridgecam/b01/cam0/frames", b"f" * 2_000_000, congestion_control=block)  # > 1 MiB
@@ -279,7 +290,8 @@ def test_pier_central_split_forwards_rois_not_full_frames(tls_dir: Path) -> None
 
 # ---------------------------------------------------------------------------------------------- other files
 def test_compose_and_k8s_yaml_parse_and_run_bridgecam_commands() -> None:
-    yaml = pytest.importorskip("yaml")
+    import yaml
+
     compose = yaml.safe_load((DEPLOY / "compose" / "docker-compose.yml").read_text())
     services = compose["services"]
     assert {"router", *SERVICES} <= set(services)

@@ -288,3 +288,22 @@ def test_contrast_threshold_of_a_float_frame_is_in_8_bit_units():
     tr2 = Tracker(_site(min_contrast_dn=20.0))
     fo2 = tr2.process(img, 0, 0)
     assert all(o.status is not TargetStatus.OK for o in fo2.targets.values())
+
+
+def test_a_long_gap_in_frame_numbers_predicts_the_last_position_not_velocity_times_the_gap():
+    """A restarted capture continues its numbering above a reserved block (services/capture/seqstate.py): the
+    next frame may be 1,000 numbers on. 0.2 px/frame times 1,025 would put the windows 205 px off."""
+    rng = np.random.default_rng(9)
+    tr = Tracker(_site(roi_margin_px=40, roi_min_margin_px=3))
+    for seq in range(25):
+        img, _ = _frame([np.array([0.2 * seq, 0.0]), np.array([0.0, 0.2 * seq])], rng)
+        regions = tr.rois()
+        crops = [(x0, y0, img[y0 : y0 + h, x0 : x0 + w].copy()) for _, x0, y0, w, h in regions]
+        tr.process(RoiFrame(crops, (H, W)) if seq else FullFrame(img), seq, 0)
+    assert tr.roi_margin_px("T0") == 3  # tight windows
+    img, truth = _frame([np.array([0.2 * 24, 0.0]), np.array([0.0, 0.2 * 24])], rng)  # still, 1,025 frames on
+    crops = [(x0, y0, img[y0 : y0 + h, x0 : x0 + w].copy()) for _, x0, y0, w, h in tr.rois()]
+    fo = tr.process(RoiFrame(crops, (H, W)), 24 + 1025, 0)
+    for k in range(2):
+        assert fo.targets[f"T{k}"].status is TargetStatus.OK
+        assert _err(fo.targets[f"T{k}"], truth[k]) < 0.05

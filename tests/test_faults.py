@@ -1,5 +1,5 @@
 """Short versions of the fault matrix (bench/faults.py): a fault while records stream loses and duplicates
-nothing in the store."""
+nothing in the store (the link cut: tests/test_link_cut.py)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "bench"))
-from faults import run_fault
+from faults import run_fault, run_pipeline
 
 pytestmark = pytest.mark.timeout(1200)
 
@@ -19,3 +19,17 @@ def test_a_fault_while_streaming_loses_and_duplicates_no_record(fault: str) -> N
     r = run_fault(fault, seconds=5.0, rate_hz=20.0, down_s=3.0)
     assert (r.lost, r.dup) == (0, 0), r
     assert r.stored_frames == r.frames
+
+
+@pytest.mark.parametrize("fault", ["kill-capture", "kill-detect", "kill-router-central"])
+def test_a_fault_on_the_secure_pier_central_pipeline_loses_and_duplicates_no_record(fault: str) -> None:
+    """The whole pipeline (capture at the pier; detect, compensate, store, view centrally) on the documented
+    secure topology (pier.json5, central.json5: TLS, mutual certificates, the generated ACL): capture SIGKILLed
+    and restarted replays its source, which the consumers drop as copies; detect SIGKILLed: capture spools
+    until a detect is back (the view's subscription to the same regions does not count); the central router
+    SIGKILLed and restarted takes the pier's link and every central session back. Every frame is stored once."""
+    r = run_pipeline(fault, secure=True, before_s=4.0, after_s=4.0)
+    assert (r.lost, r.dup) == (0, 0), r
+    assert r.stored_frames == r.frames and r.capture_exit == 0, r
+    assert r.recovery_s is not None, r
+    assert set(r.peak_rss_mb) == {"capture", "detect", "compensate", "store", "view", "router-pier", "router-central"}

@@ -14,9 +14,11 @@ import duckdb
 import numpy as np
 import polars as pl
 import pytest
+import zenoh
 
 from bridgecam.app.supervisor import spawn, terminate
 from bridgecam.common.net import free_port
+from bridgecam.common.zconfig import zenoh_config
 from bridgecam.schemas.site import load_site, parse_site
 from bridgecam.sim.export import export_scenario
 
@@ -145,6 +147,13 @@ def test_pier_and_central_routers_linked_carry_regions_of_interest_to_the_centra
         start("store", "store", site, *c, "--root", str(tmp_path / "store"), "--commit-s", "1")
         start("compensate", "compensate", site, *c, "--state-dir", str(tmp_path / "compensate"))
         start("detect", "detect", site, *c)
+        # readiness: compensate and the store subscribed (their tokens come after their subscriptions). detect
+        # does not wait for compensate, and a compensate that joined after detect's first corners missed them
+        # although they were in detect's cache (zenoh-ext history of a late joiner; seen once in a fresh clone)
+        with zenoh.open(zenoh_config({"connect": [f"tcp/127.0.0.1:{central}"]}, env={})) as z:
+            for service in ("compensate", "store"):
+                key = f"bridgecam/sim/cam0/@live/{service}/**"
+                assert wait_until(lambda k=key: bool(list(z.liveliness().get(k, timeout=2.0)))), service
         start("capture", "capture", site, "--connect", f"tcp/127.0.0.1:{pier}", "--roi")
         assert procs["capture"].wait(timeout=900) == 0
         # the store's history queryable answers over Zenoh (through the central router), journal tail included
@@ -342,8 +351,9 @@ def test_detect_service_rejects_bad_frames_counts_them_and_keeps_working(recorde
 
 
 def test_the_whole_pipeline_stores_into_s3_compatible_object_storage(recorded: Path, tmp_path: Path) -> None:
-    boto3 = pytest.importorskip("boto3")
-    moto_server = pytest.importorskip("moto.server")
+    import boto3
+    import moto.server as moto_server
+
     server = moto_server.ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
     server.start()
     try:

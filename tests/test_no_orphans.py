@@ -64,10 +64,17 @@ def _run(site: Path, tmp: Path) -> subprocess.Popen[bytes]:
     )  # fmt: skip
 
 
+def default_sigint() -> None:
+    """In the child before exec: SIGINT to its default, which Python turns into KeyboardInterrupt. A test run
+    from a shell's background job inherits SIGINT ignored (POSIX, without job control), and a Python process that
+    starts with SIGINT ignored keeps ignoring it: such a demo ran to its end and exited 0."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _demo(tmp: Path) -> subprocess.Popen[bytes]:
     return subprocess.Popen(
         [PY, "-m", "bridgecam.common.cli", "demo", "--seconds", "20", "--out", str(tmp / "demo")],
-        env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, preexec_fn=default_sigint,
     )  # fmt: skip
 
 

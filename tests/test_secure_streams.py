@@ -10,18 +10,16 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-import numpy as np
 import pytest
 import zenoh
 from tls_fixtures import make_pki, router_conf, tls_client_cfg
-from zenoh_fixtures import wait_until
+from zenoh_fixtures import running, wait_until
 
 from bridgecam.common.net import free_port
 from bridgecam.common.runtime import Message, Service
 from bridgecam.common.zconfig import zenoh_config
 from bridgecam.schemas import messages as m
 from bridgecam.schemas.keys import Keys
-from bridgecam.schemas.types import Displacement
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -49,56 +47,50 @@ def service(name: str, endpoint: str, tls_dir: Path, cert: str) -> Service:
     return svc
 
 
-@contextmanager
-def running(svc: Service) -> Iterator[None]:
-    t = threading.Thread(target=svc.run, daemon=True)
-    t.start()
-    try:
-        yield
-    finally:
-        svc.stop()
-        t.join(30)
-        svc.close()
-
-
-def disp(seq: int) -> m.pa.RecordBatch:
-    d = Displacement(seq, seq, "T1", "U1", "measuring", "paper", 0.1, 0.2, 0.3, 0.4, np.nan, 0.0, 0.0, 0.5, 0.5, 0)
-    return m.displacements_table([d], KEYS.bridge, KEYS.camera)
+def probe(seq: int) -> m.Event:
+    return m.Event("probe", "T1", f"event {seq}", "info", seq, t_ns=seq + 1)
 
 
 def test_late_subscriber_gets_history_and_recovers_a_router_restart_through_the_tls_acl(tls_dir: Path) -> None:
+    """The pier's own record stream (capture's events, an advanced publisher) through the generated ACL."""
     port = free_port()
     got: list[int] = []
     lock = threading.Lock()
 
-    def on_disp(msg: Message) -> None:
+    def on_events(msg: Message) -> None:
         with lock:
-            got.append(int(msg.batch.column("seq")[0].as_py()))
+            kinds, seqs = msg.batch.column("kind").to_pylist(), msg.batch.column("seq").to_pylist()
+            got.extend(int(q) for k, q in zip(kinds, seqs, strict=True) if k == "probe")
+
+    def unique() -> list[int]:
+        with lock:
+            return sorted(set(got))
 
     router = zenoh.open(router_conf(TLS_ACL, tls_dir, [f"tls/127.0.0.1:{port}"]))
     ep = f"tls/127.0.0.1:{port}"
-    producer = service("compensate", ep, tls_dir, "bridge-b01")  # a pier-side producer of bridge b01
+    producer = service("capture", ep, tls_dir, "bridge-b01")  # the pier-side producer of bridge b01
     consumer = service("store", ep, tls_dir, "bridgecam-central")
     try:
-        pub = producer.publisher("displacements")
-        for seq in range(20):
-            assert pub.put(disp(seq))
-        consumer.subscribe("displacements", on_disp)  # joins late
-        with running(consumer):
-            assert wait_until(lambda: sorted(got) == list(range(20))), got  # history through the ACL
-            for seq in range(20, 25):
-                pub.put(disp(seq))
-            assert wait_until(lambda: sorted(got) == list(range(25))), got
-            router.close()
-            # the router is down: what is published now waits in the publisher's cache
-            for seq in range(25, 35):
-                pub.put(disp(seq))
-            with tls_router(TLS_ACL, tls_dir, port):
-                # both clients reconnect by themselves (zenoh's connect retry); recovery fetches the missed ones
-                assert wait_until(lambda: sorted(set(got)) == list(range(35)), 180.0), sorted(set(got))
-                for seq in range(35, 40):
-                    pub.put(disp(seq))
-                assert wait_until(lambda: sorted(set(got)) == list(range(40))), sorted(set(got))
+        with running(producer):
+            for seq in range(20):
+                producer.publish_event(probe(seq))
+            assert wait_until(lambda: producer.stats.published >= 1)
+            consumer.subscribe("events", on_events)  # joins late
+            with running(consumer):
+                assert wait_until(lambda: unique() == list(range(20))), got  # history through the ACL
+                for seq in range(20, 25):
+                    producer.publish_event(probe(seq))
+                assert wait_until(lambda: unique() == list(range(25))), got
+                router.close()
+                # the router is down: what is published now waits in the publisher's cache
+                for seq in range(25, 35):
+                    producer.publish_event(probe(seq))
+                with tls_router(TLS_ACL, tls_dir, port):
+                    # both clients reconnect by themselves (zenoh's connect retry); recovery fetches the missed ones
+                    assert wait_until(lambda: unique() == list(range(35)), 180.0), unique()
+                    for seq in range(35, 40):
+                        producer.publish_event(probe(seq))
+                    assert wait_until(lambda: unique() == list(range(40))), unique()
     finally:
         producer.close()
         consumer.close()

@@ -110,6 +110,9 @@ def test_status_shows_live_services_and_a_killed_one_as_down(
         stdout=subprocess.PIPE,
         stderr=subprocess.DEVNULL,
         text=True,
+        # SIGINT to its default in the child: a test run from a shell's background job inherits it ignored, and
+        # then Ctrl-C (below) would not stop `status --watch`
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     try:
         docs = JsonLines(watch)

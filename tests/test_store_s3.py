@@ -11,7 +11,9 @@ import logging
 from collections.abc import Iterator
 from pathlib import Path
 
+import boto3
 import duckdb
+import moto.server as moto_server
 import polars as pl
 import pyarrow as pa
 import pyarrow.fs as pafs
@@ -32,9 +34,6 @@ from bridgecam.store.history import query_history
 from bridgecam.store.journal import Journal
 from bridgecam.store.parquet_sink import STAGING_DIR, ParquetSink
 
-boto3 = pytest.importorskip("boto3")
-moto_server = pytest.importorskip("moto.server")
-
 KEY, SECRET, REGION = "minio", "minio-secret", "us-east-1"
 BUCKET = "bridgecam"
 TARGETS = ("R1", "R2", "M1")
@@ -44,11 +43,8 @@ N_SEQ = 16
 @pytest.fixture(scope="module")
 def endpoint() -> Iterator[str]:
     logging.getLogger("werkzeug").setLevel(logging.ERROR)
-    try:
-        server = moto_server.ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
-        server.start()
-    except Exception as exc:
-        pytest.skip(f"moto S3 server could not start: {exc}")
+    server = moto_server.ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
+    server.start()  # a server that cannot start fails the tests (moto[server] is a test dependency)
     host, port = server.get_host_and_port()
     url = f"http://{host}:{port}"
     s3 = boto3.client("s3", endpoint_url=url, aws_access_key_id=KEY, aws_secret_access_key=SECRET, region_name=REGION)

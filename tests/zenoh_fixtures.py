@@ -18,8 +18,10 @@ import os
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -27,6 +29,7 @@ import zenoh
 
 from bridgecam.app.supervisor import spawn, terminate
 from bridgecam.common.net import free_port
+from bridgecam.common.runtime import Service
 from bridgecam.common.zconfig import zenoh_config
 
 REPO = Path(__file__).resolve().parents[1]
@@ -139,3 +142,16 @@ def router() -> Iterator[RouterProcess]:
 def router_endpoint(router: RouterProcess) -> str:
     """The endpoint (``tcp/127.0.0.1:<port>``) of a running router."""
     return router.endpoint
+
+
+@contextmanager
+def running(svc: Service) -> Iterator[None]:
+    """``svc.run`` on a thread for the block; then stop it, join the thread and close the service."""
+    t = threading.Thread(target=svc.run, daemon=True)
+    t.start()
+    try:
+        yield
+    finally:
+        svc.stop()
+        t.join(30)
+        svc.close()

@@ -35,7 +35,11 @@ services:
   capture:
     <<: *service
     image: bridgecam-capture:0.2.0
-    command: [capture, /etc/bridgecam/site.toml, --connect, tcp/router:7447]
+    # --state-dir: a live camera's frame numbering survives the container (a restart never reuses a seq)
+    command: [capture, /etc/bridgecam/site.toml, --connect, tcp/router:7447, --state-dir, /data/state]
+    volumes:
+      - ${BRIDGECAM_SITE_FILE:-./site.toml}:/etc/bridgecam/site.toml:ro
+      - state-data:/data/state
     # A live camera: pass the device through, e.g.
     # devices: ["/dev/video0:/dev/video0"]
 
@@ -47,7 +51,11 @@ services:
   compensate:
     <<: *service
     image: bridgecam-compensate:0.2.0
-    command: [compensate, /etc/bridgecam/site.toml, --connect, tcp/router:7447]
+    # --state-dir: each unit's datum survives the container (a restart never moves the zero)
+    command: [compensate, /etc/bridgecam/site.toml, --connect, tcp/router:7447, --state-dir, /data/state]
+    volumes:
+      - ${BRIDGECAM_SITE_FILE:-./site.toml}:/etc/bridgecam/site.toml:ro
+      - state-data:/data/state
 
   store:
     <<: *service
@@ -71,3 +79,4 @@ services:
 
 volumes:
   store-data:
+  state-data:

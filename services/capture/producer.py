@@ -11,7 +11,7 @@ import logging
 import threading
 import time
 from collections import OrderedDict
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -96,6 +96,7 @@ class Producer:
         roi: bool = False,
         seed: int = 0,
         hold_frames: int = 16,
+        next_seq: Callable[[], int] | None = None,
     ) -> None:
         if isinstance(settings, SiteConfig):
             settings = CaptureSettings.from_site(settings)
@@ -123,7 +124,7 @@ class Producer:
             # synthetic capture times start now (the scene's own clock is relative), like a live camera's
             self._t_offset_ns = time.time_ns() - int(self._scene.t_ns(0))
         else:
-            self._it = open_source(src, settings.fps, n_frames)
+            self._it = open_source(src, settings.fps, n_frames, next_seq=next_seq)
             self.n_frames = n_frames if n_frames is not None else -1
         self._i = 0
 

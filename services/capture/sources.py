@@ -7,10 +7,11 @@ cannot be read (corrupt or truncated file, a camera read failure) is not silentl
 
 from __future__ import annotations
 
+import itertools
 import logging
 import re
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -119,8 +120,15 @@ def video_frames(path: str, fps: float | None = None, start_seq: int = 0, t0_ns:
         raise SourceError(f"video {path} has no readable frames")
 
 
-def camera_frames(spec: str, max_failures: int = 50) -> Iterator[Frame | BadFrame]:
-    """A live camera: a device index ("0"), a URL (rtsp://…, http://…) or a GStreamer pipeline (contains '!')."""
+def camera_frames(
+    spec: str, max_failures: int = 50, next_seq: Callable[[], int] | None = None
+) -> Iterator[Frame | BadFrame]:
+    """A live camera: a device index ("0"), a URL (rtsp://…, http://…) or a GStreamer pipeline (contains '!').
+
+    ``next_seq`` numbers the frames (default 0, 1, …); capture passes a
+    :class:`~bridgecam.capture.seqstate.SeqReserve`'s, so that numbers keep rising across its restarts."""
+    counter = itertools.count()
+    number = next_seq or counter.__next__
     if spec.isdigit():
         cap = cv2.VideoCapture(int(spec))
     elif "!" in spec:
@@ -129,7 +137,6 @@ def camera_frames(spec: str, max_failures: int = 50) -> Iterator[Frame | BadFram
         cap = cv2.VideoCapture(spec)
     if not cap.isOpened():
         raise SourceError(f"cannot open camera '{spec}'")
-    seq = 0
     failures = 0
     try:
         while True:
@@ -137,14 +144,12 @@ def camera_frames(spec: str, max_failures: int = 50) -> Iterator[Frame | BadFram
             t = time.time_ns()
             if not ok:
                 failures += 1
-                yield BadFrame(seq, t, "camera read failed")
+                yield BadFrame(number(), t, "camera read failed")
                 if failures >= max_failures:
                     raise SourceError(f"camera '{spec}': {failures} consecutive read failures")
-                seq += 1
                 continue
             failures = 0
-            yield Frame(seq, t, to_mono(img))
-            seq += 1
+            yield Frame(number(), t, to_mono(img))
     finally:
         cap.release()
 
@@ -173,8 +178,12 @@ def synthetic_frames(
         yield Frame(i, t, scene.render(i, rng=rng), f"{scenario}#{i}")
 
 
-def open_source(src: SourceConfig, fps: float, n_frames: int | None = None) -> Iterator[Frame | BadFrame]:
-    """The frames of source ``src`` (a site's ``[source]``); ``fps`` times a source that has no clock of its own."""
+def open_source(
+    src: SourceConfig, fps: float, n_frames: int | None = None, next_seq: Callable[[], int] | None = None
+) -> Iterator[Frame | BadFrame]:
+    """The frames of source ``src`` (a site's ``[source]``); ``fps`` times a source that has no clock of its own.
+    ``next_seq`` numbers a live camera's frames (see :func:`camera_frames`); the other sources number theirs
+    by position, the same in every run."""
     if src.kind == "folder":
         assert src.path is not None
         it: Iterator[Frame | BadFrame] = folder_frames(src.path, fps)
@@ -183,7 +192,7 @@ def open_source(src: SourceConfig, fps: float, n_frames: int | None = None) -> I
         it = video_frames(src.path, fps)
     elif src.kind == "camera":
         assert src.path is not None
-        it = camera_frames(src.path)
+        it = camera_frames(src.path, next_seq=next_seq)
     else:
         it = synthetic_frames(src.scenario, n_frames=n_frames)
     if n_frames is None and src.duration_s is not None:

@@ -4,16 +4,24 @@ Least privilege per stream and direction (issue 10, DESIGN.md rule 12). Identiti
 Names (mTLS); ZIDs are not authenticated and never used. Keys: ``bridgecam/<bridge>/<camera>/<stream>``.
 
 - **pier** of bridge B (CN ``bridge-B`` by default): may *put* only what a pier produces — ``frames``,
-  ``rois``, ``thumbnails``, ``events``, ``health/*`` of B — and receive only ``roi_requests`` of B. It may not
-  put corners, displacements or motion, nor declare a queryable outside its own advanced publishers' ``@adv``
-  cache space (so never the ``history`` queryable).
+  ``rois``, ``thumbnails``, ``events``, ``health/capture`` of B — and receive only ``roi_requests`` of B. It
+  may not put corners, displacements or motion, nor declare a queryable outside its own advanced publishers'
+  ``@adv`` cache space and capture's ``roi_fetch`` (so never the ``history`` queryable), nor send a query
+  other than its advanced subscriber's cache queries (so never ``compensate/rebaseline`` or ``notify/ack``).
+  Its liveliness tokens are capture's only.
 - **central** (compute, store; CN ``bridgecam-central`` by default, or the loopback ``tcp`` interface): all
   of ``bridgecam/**``.
-- **viewer** / analytics: read-only — subscribe, query, liveliness queries; never put or serve.
+- **viewer** / analytics: read-only — subscribe, query the store's ``history``, liveliness queries; never put,
+  serve, or send a command query (re-baseline, alarm acknowledgement).
 
 ``@`` chunks are verbatim (``**`` does not match them): every grant lists the ``@live`` liveliness space and
 zenoh-ext's ``@adv`` space (cache queries, heartbeats, publisher detection) explicitly, and only for the keys
 a role needs.
+
+The deployed router configs carry the generated section: ``bridgecam acl deploy/inventory.toml --update
+deploy/profiles/central.json5 --update deploy/router/router-tls-acl.json5`` rewrites their ``access_control``
+(:func:`update_config_text`), and a test fails when a committed config differs from what the committed
+inventory generates.
 
 Inventory (TOML)::
 
@@ -33,6 +41,7 @@ Inventory (TOML)::
 from __future__ import annotations
 
 import json
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,9 +49,16 @@ from typing import Any
 
 from bridgecam.schemas.keys import validate_id
 
-PIER_PUTS = ("frames", "rois", "thumbnails", "events", "health/*")
+PIER_SERVICES = ("capture",)  # the services that run at a pier (docs/deployment.md section 2)
+PIER_PUTS = ("frames", "rois", "thumbnails", "events", *(f"health/{s}" for s in PIER_SERVICES))
 PIER_RECEIVES = ("roi_requests",)
 PIER_ADVANCED = ("events", "roi_requests")  # the pier's advanced publisher (events) and subscriber (roi_requests)
+# wildcard-over-bridges forms of what a pier produces, as central subscribers declare them (see access_control)
+ANY_BRIDGE_SUBSCRIPTIONS = [
+    *(f"bridgecam/*/*/{s}" for s in PIER_PUTS),
+    "bridgecam/*/*/health/*",
+]
+ANY_BRIDGE_ADVANCED = [f"bridgecam/*/*/{s}/@adv/**" for s in PIER_ADVANCED if s in PIER_PUTS]
 LIVE = ("liveliness_token", "liveliness_query", "declare_liveliness_subscriber")
 
 
@@ -107,8 +123,12 @@ def _rule(rid: str, flows: list[str], messages: list[str], keys: list[str]) -> d
     return {"id": rid, "permission": "allow", "flows": flows, "messages": messages, "key_exprs": keys}
 
 
-def access_control(inv: Inventory) -> dict[str, Any]:
-    """The ``access_control`` section of a zenoh router config (default deny)."""
+def access_control(inv: Inventory, loopback: bool | None = None) -> dict[str, Any]:
+    """The ``access_control`` section of a zenoh router config (default deny).
+
+    ``loopback`` overrides the inventory's ``central.loopback_tcp``: a router without a tcp listener (the
+    TLS-only ``router-tls-acl.json5``) gets no ``lo``/``tcp`` subject, which could never match there.
+    """
     rules: list[dict[str, Any]] = []
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
@@ -116,28 +136,39 @@ def access_control(inv: Inventory) -> dict[str, Any]:
         base = f"bridgecam/{b}/*"
         adv = [f"{base}/{s}/@adv/**" for s in PIER_ADVANCED]
         live = [f"{base}/@live/**"]
-        ids = [f"pier-{b}-put", f"pier-{b}-receive", f"pier-{b}-declare", f"pier-{b}-adv", f"pier-{b}-live"]
-        ids.append(f"pier-{b}-fetch")
-        rules += [
-            _rule(ids[0], ["ingress"], ["put", "delete"], [f"{base}/{s}" for s in PIER_PUTS]),
-            _rule(ids[1], ["egress"], ["put"], [f"{base}/{s}" for s in PIER_RECEIVES]),
+        own_tokens = [f"{base}/@live/{s}/*" for s in PIER_SERVICES]
+        p = f"pier-{b}"
+        pier_rules = [
+            _rule(f"{p}-put", ["ingress"], ["put", "delete"], [f"{base}/{s}" for s in PIER_PUTS]),
+            _rule(f"{p}-receive", ["egress"], ["put"], [f"{base}/{s}" for s in PIER_RECEIVES]),
+            # an advanced publisher answers a cache query with the samples on their own key, not under @adv
+            _rule(f"{p}-replay", ["ingress"], ["reply"], [f"{base}/{s}" for s in PIER_ADVANCED if s in PIER_PUTS]),
+            _rule(f"{p}-replayed", ["egress"], ["reply"], [f"{base}/{s}" for s in PIER_ADVANCED if s in PIER_RECEIVES]),
             # subscriptions: the pier's own (roi_requests) in, the central ones for what the pier produces out
-            _rule(ids[2], ["ingress", "egress"], ["declare_subscriber"], [f"bridgecam/{b}/**"]),
+            _rule(f"{p}-declare", ["ingress", "egress"], ["declare_subscriber"], [f"bridgecam/{b}/**"]),
+            # central subscribers over every bridge (``bridgecam status``: bridgecam/*/*/health/*, .../events):
+            # the ACL matches a declaration by inclusion, and a pier that never hears of a subscriber drops its
+            # puts at the source; only the wildcard forms of what the pier produces go out, no other bridge's name
+            _rule(f"{p}-declare-any", ["egress"], ["declare_subscriber"], ANY_BRIDGE_SUBSCRIPTIONS),
+            _rule(f"{p}-ask-any", ["egress"], ["declare_subscriber", "query"], ANY_BRIDGE_ADVANCED),
             # advanced publisher (events) / subscriber (roi_requests): cache queries, replies, heartbeats, tokens
             _rule(
-                ids[3],
+                f"{p}-adv",
                 ["ingress", "egress"],
                 ["put", "declare_subscriber", "declare_queryable", "query", "reply", *LIVE],
                 adv,
             ),
-            _rule(ids[4], ["ingress", "egress"], list(LIVE), live),
+            # liveliness: the pier declares only its own services' tokens, and sees and asks about its bridge's
+            _rule(f"{p}-token", ["ingress"], ["liveliness_token"], own_tokens),
+            _rule(f"{p}-live-ask", ["ingress"], ["liveliness_query", "declare_liveliness_subscriber"], live),
+            _rule(f"{p}-live", ["egress"], list(LIVE), live),
             # capture's queryable for more pixels of a held frame: declared and answered by the pier only
-            _rule(ids[5], ["ingress"], ["declare_queryable", "reply"], [f"{base}/roi_fetch"]),
-            _rule(f"pier-{b}-fetch-in", ["egress"], ["query"], [f"{base}/roi_fetch"]),
+            _rule(f"{p}-fetch", ["ingress"], ["declare_queryable", "reply"], [f"{base}/roi_fetch"]),
+            _rule(f"{p}-fetch-in", ["egress"], ["query"], [f"{base}/roi_fetch"]),
         ]
-        ids.append(f"pier-{b}-fetch-in")
-        subjects.append({"id": f"pier-{b}", "cert_common_names": inv.pier_cns[b]})
-        policies.append({"id": f"pier-{b}", "rules": ids, "subjects": [f"pier-{b}"]})
+        rules += pier_rules
+        subjects.append({"id": p, "cert_common_names": inv.pier_cns[b]})
+        policies.append({"id": p, "rules": [r["id"] for r in pier_rules], "subjects": [p]})
     everything = [
         "put", "delete", "declare_subscriber", "query", "reply", "declare_queryable", *LIVE,
     ]  # fmt: skip
@@ -151,29 +182,88 @@ def access_control(inv: Inventory) -> dict[str, Any]:
     )
     central_subjects = ["central"]
     subjects.append({"id": "central", "cert_common_names": inv.central_cns})
-    if inv.central_loopback:
+    if inv.central_loopback if loopback is None else loopback:
         subjects.append({"id": "central-local", "interfaces": ["lo"], "link_protocols": ["tcp"]})
         central_subjects.append("central-local")
     policies.append({"id": "central", "rules": ["central-all"], "subjects": central_subjects})
     for vid, cns, vbridges in inv.viewers:
-        keys = [
+        v = f"viewer-{vid}"
+        see = [
             k for b in vbridges for k in (f"bridgecam/{b}/**", f"bridgecam/{b}/*/@live/**", f"bridgecam/{b}/**/@adv/**")
         ]
+        # queries: the store's history and advanced subscribers' cache queries only — a query on
+        # compensate/rebaseline or notify/ack is a command, not a read
+        ask = [k for b in vbridges for k in (f"bridgecam/{b}/*/history", f"bridgecam/{b}/**/@adv/**")]
         rules += [
-            _rule(f"viewer-{vid}-ask", ["ingress"], ["declare_subscriber", "query", "liveliness_query", "declare_liveliness_subscriber"], keys),
-            _rule(f"viewer-{vid}-receive", ["egress"], ["put", "reply", "liveliness_token", "declare_queryable"], keys),
+            _rule(f"{v}-subscribe", ["ingress"], ["declare_subscriber", "liveliness_query", "declare_liveliness_subscriber"], see),
+            _rule(f"{v}-ask", ["ingress"], ["query"], ask),
+            _rule(f"{v}-receive", ["egress"], ["put", "reply", "liveliness_token", "declare_queryable"], see),
         ]  # fmt: skip
-        subjects.append({"id": f"viewer-{vid}", "cert_common_names": cns})
-        policies.append(
-            {
-                "id": f"viewer-{vid}",
-                "rules": [f"viewer-{vid}-ask", f"viewer-{vid}-receive"],
-                "subjects": [f"viewer-{vid}"],
-            }
-        )
+        subjects.append({"id": v, "cert_common_names": cns})
+        policies.append({"id": v, "rules": [f"{v}-subscribe", f"{v}-ask", f"{v}-receive"], "subjects": [v]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
-def render(inv: Inventory) -> str:
+def render(inv: Inventory, loopback: bool | None = None) -> str:
     """JSON (valid JSON5) of the ``access_control`` section, to paste into or ``--cfg`` a router config."""
-    return json.dumps(access_control(inv), indent=2)
+    return json.dumps(access_control(inv, loopback), indent=2)
+
+
+GENERATED = "// Generated by `bridgecam acl deploy/inventory.toml --update <this file>`; edit the inventory, not this."
+_SECTION = re.compile(r"^([ \t]*)(?://[ ]Generated by `bridgecam acl[^\n]*\n[ \t]*)?access_control\s*:\s*\{", re.M)
+
+
+def _json5(value: Any, indent: str) -> str:
+    """Compact JSON: objects one key per line, lists of strings on one line when short (valid JSON5)."""
+    inner = indent + "  "
+    if isinstance(value, dict):
+        items = [f"{inner}{k}: {_json5(v, inner)}," for k, v in value.items()]
+        return "{\n" + "\n".join(items) + f"\n{indent}}}"
+    if isinstance(value, list):
+        flat = "[" + ", ".join(json.dumps(v) for v in value) + "]"
+        if all(not isinstance(v, dict | list) for v in value) and len(inner) + len(flat) <= 100:
+            return flat
+        return "[\n" + "\n".join(f"{inner}{_json5(v, inner)}," for v in value) + f"\n{indent}]"
+    return json.dumps(value)
+
+
+def _closing_brace(text: str, open_at: int) -> int:
+    """Index of the ``}`` matching the ``{`` at ``open_at``, skipping strings and ``//`` / ``/* */`` comments."""
+    depth, i = 0, open_at
+    while i < len(text):
+        c = text[i]
+        if c in "\"'":
+            i += 1
+            while i < len(text) and text[i] != c:
+                i += 2 if text[i] == "\\" else 1
+        elif text.startswith("//", i):
+            i = text.find("\n", i)
+            i = len(text) if i < 0 else i
+        elif text.startswith("/*", i):
+            i = text.index("*/", i) + 1
+        elif c == "{":
+            depth += 1
+        elif c == "}":
+            depth -= 1
+            if depth == 0:
+                return i
+        i += 1
+    raise InventoryError("the config's access_control section has no closing brace")
+
+
+def update_config_text(text: str, section: dict[str, Any]) -> str:
+    """``text`` (a JSON5 router config) with its ``access_control`` section replaced by ``section``, under a
+    comment that says it is generated; everything else (comments included) is kept byte for byte. A config
+    without the section gets it before its final ``}``. Applying it twice changes nothing (drift test)."""
+    m = _SECTION.search(text)
+    if m is None:
+        end = text.rstrip().rindex("}")
+        start, indent, rest = end, "  ", text[end:]
+        prefix = text[:end].rstrip() + "\n\n"
+    else:
+        close = _closing_brace(text, m.end() - 1)
+        tail = close + 1 + (text[close + 1 : close + 2] == ",")
+        start, indent, rest = m.start(), m.group(1), text[tail:]
+        prefix = text[:start]
+    block = f"{indent}{GENERATED}\n{indent}access_control: {_json5(section, indent)},"
+    return prefix + block + ("\n" + rest.lstrip("\n") if m is None else rest)

@@ -25,6 +25,7 @@ PROVIDER: dict[str, str] = {
     "detect": "services/detect",
     "compensate": "services/compensate",
     "rebaseline": "services/compensate",
+    "recover-datum": "services/compensate",
     "store": "services/store",
     "query": "services/store",
     "view": "services/view",
@@ -102,6 +103,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
         stream=sys.stderr,
     )
+    if os.environ.get("RUST_LOG"):  # zenoh's own log (routing, queries), for a diagnosis: RUST_LOG=zenoh=debug
+        import zenoh
+
+        zenoh.init_log_from_env_or("error")
     run: Callable[[argparse.Namespace], int] = args._run
     try:
         return int(run(args) or 0)

@@ -62,7 +62,9 @@ class MessagePublisher:
                         congestion_control=qos.congestion_control, priority=qos.priority, express=qos.express
                     ),
                 ),
-                sample_miss_detection=zext.MissDetectionConfig(heartbeat=None, sporadic_heartbeat=qos.heartbeat_s),
+                # periodic, not sporadic: a sporadic heartbeat is sent once after the last change, and when that one is
+                # lost with the samples before it (a link closed under load) the subscriber never learns of the miss
+                sample_miss_detection=zext.MissDetectionConfig(heartbeat=qos.heartbeat_s),
                 publisher_detection=True,
                 **kwargs,
             )
@@ -82,14 +84,24 @@ class MessagePublisher:
         name = messages.schema_name(batch.schema)
         if name != self.schema_name:
             raise MessageError("unexpected_schema", f"publisher of {self.schema_name!r} got a {name!r} batch")
-        payload = encode(batch)
+        return self.put_encoded(encode(batch), self.stamp(seq).to_bytes())
+
+    def stamp(self, seq: int | None = None) -> Stamp:
+        """Take the next stamp of this publisher (its sequence number), for a message published later with
+        :meth:`put_encoded` — capture's spool writes a message to disk with its stamp before sending it."""
         with self._lock:
             if seq is not None:
                 self._seq = int(seq)
             stamp = Stamp(self._source, self._epoch, self._seq, time.time_ns())
             self._seq += 1
+        return stamp
+
+    def put_encoded(self, payload: bytes, attachment: bytes) -> bool:
+        """Publish an encoded message with the stamp it was given (:meth:`stamp`); False (counted, logged) if
+        zenoh refused it. A message sent again keeps its first stamp, so a receiver drops the copy it already
+        has as a duplicate (:class:`~bridgecam.common.stamps.SeqTracker`)."""
         try:
-            self._pub.put(payload, attachment=stamp.to_bytes())
+            self._pub.put(payload, attachment=attachment)
         except Exception as exc:
             self._svc._publish_failed(self, exc)
             return False
@@ -98,6 +110,13 @@ class MessagePublisher:
             with self._svc.stats.lock:
                 self._svc.stats.published += 1
         return True
+
+    @property
+    def matching(self) -> bool:
+        """Whether a subscriber matches this key now (always True for advanced publishers, whose cache serves
+        late joiners). Through routers it turns False once the router has lost the link to the subscribers."""
+        status = getattr(self._pub, "matching_status", None)
+        return True if status is None else bool(status.matching)
 
     def wait_matching(self, timeout_s: float | None = None) -> bool:
         """Wait until a subscriber matches this key (plain publishers; advanced ones return True at once,

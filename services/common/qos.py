@@ -34,7 +34,7 @@ class StreamQos:
     cache_samples: int = 0  # AdvancedPublisher cache per key (the outage it survives, in messages)
     inbox: Literal["ring", "fifo"] = "fifo"  # ring: drop oldest (counted); fifo: block (back-pressure)
     capacity: int = 256  # inbox capacity, messages
-    heartbeat_s: float = 0.5  # sporadic heartbeat period of advanced publishers
+    heartbeat_s: float = 0.5  # periodic heartbeat of advanced publishers (a lost last sample is detected)
 
 
 _RELIABLE = zenoh.Reliability.RELIABLE

@@ -13,7 +13,7 @@ What the runtime guarantees (DESIGN.md rules 1–4, 9; STYLE.md arroyo model):
   (corners, displacements, motion, events, ROI requests) BLOCK on ``DATA_HIGH``; health DROP on
   ``BACKGROUND``; history replies BLOCK on ``DATA``. No priority carries both BLOCK and DROP traffic. Every
   QoS field is set explicitly.
-- **Record streams survive a router restart**: they use ``zenoh.ext`` AdvancedPublisher (cache, sporadic
+- **Record streams survive a router restart**: they use ``zenoh.ext`` AdvancedPublisher (cache, periodic
   heartbeat miss detection, publisher detection) and AdvancedSubscriber (heartbeat recovery, late-joiner
   history). Frames use plain pub/sub: a lost frame is counted, not recovered.
 - **Sequence numbers end to end**: every message carries a :class:`Stamp` attachment (source, epoch,
@@ -21,7 +21,8 @@ What the runtime guarantees (DESIGN.md rules 1–4, 9; STYLE.md arroyo model):
   are skipped.
 - **Heavy work off zenoh threads**: each subscription has a Rust ``FifoChannel`` (zenoh never needs the
   GIL on its network threads) drained by one receive thread into a bounded Python inbox — a ring for
-  frames (oldest dropped and counted), a FIFO for records (blocks, back-pressuring zenoh). One worker
+  frames (oldest dropped and counted), a FIFO for records (blocks, back-pressuring zenoh); one queue per
+  source, served in turn, so a flooding publisher waits behind itself (drops charged to it). One worker
   thread runs all handlers, timers and the optional producer loop, so handlers need no locks.
 - **Bad messages are data**: a :class:`~bridgecam.schemas.codec.MessageError` is counted, logged
   (rate-limited) and reported as an ``events`` record of kind ``rejected_message``; an unexpected handler

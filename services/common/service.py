@@ -36,6 +36,29 @@ EXIT_CIRCUIT_OPEN = 3
 # --------------------------------------------------------------------------------------------- Service
 
 
+class ServiceWatch:
+    """The live instances of one service, from their liveliness tokens (:meth:`Service.watch_service`)."""
+
+    def __init__(self) -> None:
+        self._live: set[str] = set()
+        self._lock = threading.Lock()
+        self.seen = threading.Event()  # set once any instance has been seen
+
+    def on_token(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._live.add(key)
+                self.seen.set()
+            else:
+                self._live.discard(key)
+
+    @property
+    def alive(self) -> bool:
+        with self._lock:
+            return bool(self._live)
+
+
 class Service:
     """One service process: a Zenoh session plus the worker that runs its handlers.
 
@@ -92,8 +115,10 @@ class Service:
         self._cv = threading.Condition()
         self._subs: list[_Subscription] = []
         self._pubs: list[MessagePublisher] = []
+        self._watches: list[Any] = []  # liveliness subscribers of watch_service
         self._timers: list[_Timer] = []
         self._stop_hooks: list[Callable[[], None]] = []
+        self._health_extras: list[Callable[[], dict[str, Any]]] = []
         self._limiter = RateLimiter(reject_log_period_s)
         self._pending_events: deque[messages.Event] = deque(maxlen=1000)
         self._session: zenoh.Session | None = None
@@ -146,21 +171,24 @@ class Service:
             self.keys.live(self.name, self.instance),
         )
 
+    def watch_service(self, service: str) -> ServiceWatch:
+        """Follow the liveliness tokens of ``service`` (any instance, this camera) for the life of this
+        service: :attr:`ServiceWatch.alive` says whether one exists now."""
+        w = ServiceWatch()
+        sub = self.session.liveliness().declare_subscriber(self.keys.live(service), w.on_token, history=True)
+        self._watches.append(sub)
+        return w
+
     def wait_for_service(self, service: str, timeout_s: float | None = None) -> bool:
         """Wait until a liveliness token of ``service`` (any instance, this camera) exists — as long as it
         takes when ``timeout_s`` is None, or until this service is stopped. Returns whether it appeared."""
-        found = threading.Event()
-
-        def on_token(sample: zenoh.Sample) -> None:
-            if sample.kind == zenoh.SampleKind.PUT:
-                found.set()
-
-        sub = self.session.liveliness().declare_subscriber(self.keys.live(service), on_token, history=True)
+        w = ServiceWatch()
+        sub = self.session.liveliness().declare_subscriber(self.keys.live(service), w.on_token, history=True)
         try:
             deadline = None if timeout_s is None else time.monotonic() + timeout_s
-            while not found.wait(0.05):
+            while not w.seen.wait(0.05):
                 if self._stop.is_set() or (deadline is not None and time.monotonic() > deadline):
-                    return found.is_set()
+                    return w.seen.is_set()
             return True
         finally:
             try:
@@ -180,6 +208,11 @@ class Service:
             self._health_thread.join(timeout=self.health_period_s + 1.0)
         for pub in self._pubs:
             pub.undeclare()
+        for w in self._watches:
+            try:
+                w.undeclare()
+            except Exception as exc:
+                log.debug("undeclare liveliness subscriber: %s", exc)
         if self._token is not None:
             try:
                 self._token.undeclare()
@@ -409,7 +442,16 @@ class Service:
         sub = item.sub
         try:
             dec = decode(item.payload, expected=sub.expected)
-            msg = Message(item.key, sub.stream, dec.name, dec.batch, item.stamp, item.t_received_ns, item.payload)
+            msg = Message(
+                item.key,
+                sub.stream,
+                dec.name,
+                dec.batch,
+                item.stamp,
+                item.t_received_ns,
+                item.payload,
+                item.t_queued_ns,
+            )
             sub.handler(msg)
         except MessageError as exc:
             self._failed(sub, item, "rejected", exc.kind, str(exc), exc_info=False)
@@ -491,9 +533,14 @@ class Service:
                     c.resets += 1
                 log.info("%s: %s restarted publishing on %s", self.source, stamp.source, key)
         item = _Item(sub, key, sample.payload.to_bytes(), stamp, t_recv)
-        if sub.inbox.put(item, self._stop):
+        if sub.inbox.put(item, self._stop):  # a full ring drops the oldest of the same source (inbox.py)
             with self.stats.lock:
                 c.queue_dropped += 1
+            allowed, suppressed = self._limiter.allow((sub.stream, "queue_dropped"))
+            if allowed:
+                more = f" (+{suppressed} more since last report)" if suppressed else ""
+                src = stamp.source if stamp is not None else key
+                log.warning("%s: inbox of %s full for %s: dropped its oldest%s", self.source, key, src, more)
 
     # ------------------------------------------------------------------------------------ events / health
 
@@ -522,8 +569,25 @@ class Service:
         with self._cv:
             return sum(len(s.inbox) for s in self._subs)
 
+    def add_health(self, fn: Callable[[], dict[str, Any]]) -> None:
+        """Add ``fn()``'s counters to the ``extra`` of every health record (e.g. capture's spool)."""
+        self._health_extras.append(fn)
+
+    def dropped_by_source(self) -> dict[str, dict[str, int]]:
+        """Ring-inbox drops per stream and source: a flood is charged to the publisher that sent it."""
+        out: dict[str, dict[str, int]] = {}
+        with self._cv:
+            for sub in self._subs:
+                per = out.setdefault(sub.stream, {})
+                for src, n in sub.inbox.dropped_by_source.items():
+                    per[src] = per.get(src, 0) + n
+        return {k: v for k, v in out.items() if v}
+
     def health_row(self) -> dict[str, Any]:
-        return self.stats.row(self.queue_depth(), extra={"stopping": self._stop.is_set()})
+        extra: dict[str, Any] = {"stopping": self._stop.is_set(), "dropped_by_source": self.dropped_by_source()}
+        for fn in self._health_extras:
+            extra.update(fn())
+        return self.stats.row(self.queue_depth(), extra=extra)
 
     def _publish_health(self) -> None:
         if self._health_pub is None:

@@ -8,7 +8,8 @@ bridgecam defaults, chosen for services on a shared machine:
 
 - mode ``client`` when a connect endpoint is given, else ``peer``;
 - multicast scouting **off**, so tests and unrelated deployments never discover each other;
-- shared memory **on** (implicit SHM for large messages between co-located processes, DESIGN.md rule 5).
+- shared memory **on** (implicit SHM for large messages between co-located processes, DESIGN.md rule 5), for
+  messages of :data:`SHM_MIN_BYTES` and more (frames, not records).
 
 Always (also over a config file; ``--cfg`` can still override): wait for the endpoints to connect as long as it
 takes, with Zenoh's own retry — ``connect/timeout_ms = -1``, ``connect/exit_on_failure = false``, retry period
@@ -101,8 +102,18 @@ BLOCK_WAIT_US = 300_000_000
 """How long a BLOCK send may wait for the link before zenoh closes it, µs (zenoh's default: 5 s)."""
 
 
-QUERY_TIMEOUT_MS = 60_000
-"""Default timeout of the session's queries, ms (zenoh's default: 10 s), advanced subscribers' history included."""
+SHM_MIN_BYTES = 512 * 1024
+"""Smallest message sent through implicit shared memory (zenoh's default: 3 KiB). Frames (MBs) use it; records do
+not: a record can wait minutes in a cache, a FIFO and a busy consumer's inbox, and corner messages that waited
+4.7 min for a CPU-starved compensate arrived corrupt out of the 16 MiB SHM pool ("not_arrow", 155 in a row,
+tests/test_datum_restart.py under two CPU burners); a copy of a few KB costs nothing beside that."""
+
+
+QUERY_TIMEOUT_MS = 600_000
+"""Default timeout of the session's queries, ms (zenoh's default: 10 s), advanced subscribers' history included.
+A restarted consumer's history query is answered at the pace the consumer handles the replies (they share its
+back-pressured inbox): a thousand samples to a CPU-starved compensate took more than the 60 s this was before,
+and the live samples held behind the timed-out query were lost (tests/test_datum_restart.py, two CPU burners)."""
 
 
 def _insert(conf: zenoh.Config, key: str, value: Any, origin: str) -> None:
@@ -190,6 +201,10 @@ def zenoh_config(
         shm = True
     if shm is not None:
         _insert(conf, "transport/shared_memory/enabled", bool(shm), "shm")
+    if shm:
+        _insert(
+            conf, "transport/shared_memory/transport_optimization/message_size_threshold", SHM_MIN_BYTES, "shm size"
+        )
 
     for item in _get(args, "cfg") or []:
         key, value = parse_cfg_item(item)

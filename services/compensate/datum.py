@@ -21,8 +21,6 @@ targets: no new zero is taken silently; the unit waits for an explicit re-baseli
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,6 +28,8 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+
+from bridgecam.common.atomic import write_text_atomic
 
 F64 = NDArray[np.float64]
 
@@ -140,24 +140,8 @@ def average_datum(
 
 def write_state(path: str | Path, datums: Mapping[str, Datum]) -> None:
     """Write all units' datums to ``path`` atomically (temporary file, fsync, rename, fsync of the directory)."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
     text = json.dumps({"version": DATUM_VERSION, "units": {u: d.to_dict() for u, d in sorted(datums.items())}})
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", dir=p.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    dfd = os.open(p.parent, os.O_RDONLY)
-    try:
-        os.fsync(dfd)
-    finally:
-        os.close(dfd)
+    write_text_atomic(path, text)
 
 
 def read_state_units(path: str | Path) -> tuple[dict[str, Datum], dict[str, str]]:

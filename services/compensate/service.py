@@ -20,6 +20,7 @@ from typing import Any
 
 import zenoh
 
+from bridgecam.common.identity import check_identity
 from bridgecam.common.runtime import Message, Service
 from bridgecam.common.svcargs import EXIT_CONFIG, add_service_arguments, load_site_or_exit, make_service
 from bridgecam.compensate.alarms import AlarmState
@@ -126,6 +127,7 @@ def run(args: argparse.Namespace) -> int:
             svc.event(kind, subject, text, severity=_SEVERITY.get(kind, "info"))
 
         def on_corners(msg: Message) -> None:
+            check_identity(msg.key, msg.batch, msg.stamp.source if msg.stamp else None)  # bridge/camera = the key's
             obs = messages.observations_from_table(msg.batch)
             res = comp.process(obs)
             events = res.events + state.after(res.events)  # the file first: an event never gets ahead of it

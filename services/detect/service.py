@@ -20,6 +20,8 @@ from bridgecam.detect.xcorner import warm_up
 from bridgecam.schemas import messages
 from bridgecam.schemas.codec import MessageError, decode, encode
 
+FETCH_QUIET_S = 30.0  # after a fetch without any answer, none for this long
+
 log = logging.getLogger("bridgecam.detect")
 
 
@@ -49,13 +51,29 @@ def run(args: argparse.Namespace) -> int:
         corners_pub = svc.publisher("corners")
         requests_pub = svc.publisher("roi_requests")
         last_state: dict[str, str] = {}
+        newest = [-1]  # the highest frame number measured
 
-        def handle(view: FullFrame | RoiFrame, seq: int, t_capture_ns: int) -> None:
-            obs = tracker.process(view, seq, t_capture_ns)
-            corners_pub.put(messages.corners_table(obs, bridge, camera))
+        def send_requests(seq: int) -> None:
             reqs = [messages.RoiRequest(seq + 1, tid, x0, y0, w, h) for (tid, x0, y0, w, h) in tracker.rois()]
             if reqs:
                 requests_pub.put(messages.roi_request_batch(reqs))
+
+        def handle(view: FullFrame | RoiFrame, seq: int, t_capture_ns: int, stream: str) -> None:
+            # Each frame number is measured once. A camera's numbers only rise (capture's --state-dir keeps
+            # them rising across its restarts), so a frame at or below the newest one measured is a copy: a
+            # restarted capture whose file or synthetic source replays from its start (new stamps, new capture
+            # times, so neither the stamp's sequence nor the store would know it). Counted as a duplicate.
+            if seq <= newest[0]:
+                c = svc.stats.stream(stream)
+                with svc.stats.lock:
+                    c.duplicates += 1
+                log.debug("frame %d: at or below frame %d, already measured: a copy, dropped", seq, newest[0])
+                send_requests(newest[0])  # a replaying capture still learns where the regions are
+                return
+            newest[0] = seq
+            obs = tracker.process(view, seq, t_capture_ns)
+            corners_pub.put(messages.corners_table(obs, bridge, camera))
+            send_requests(seq)
             state = tracker.state()
             for tid, st in state.items():
                 if last_state.get(tid) != st:
@@ -73,16 +91,30 @@ def run(args: argparse.Namespace) -> int:
                 view = FullFrame(messages.image_from_frame(msg.batch))
             except FrameError as exc:  # wrong dtype or channels: a rejected message, counted, not a crash
                 raise MessageError("bad_content", f"frame {info.seq}: {exc}") from None
-            handle(view, info.seq, info.t_capture_ns)
+            handle(view, info.seq, info.t_capture_ns, "frames")
+
+        capture_seen = svc.watch_service("capture")
+        quiet_until = [0.0]  # no fetch before this (monotonic s): the last one got no answer at all
 
         def fetch(seq: int, region: tuple[int, int, int, int]) -> list[tuple[int, int, object]] | None:
-            """More pixels of frame ``seq`` from capture's ``roi_fetch`` queryable (None: not held, no answer)."""
+            """More pixels of frame ``seq`` from capture's ``roi_fetch`` queryable (None: not held, no answer).
+            Not asked while no capture is alive (a backlog replayed after capture finished, or a cut link), nor
+            for FETCH_QUIET_S after a query that got no answer at all: each would wait its whole timeout, and a
+            backlog of frames whose targets left their regions would be replayed at one frame per timeout."""
+            if not capture_seen.alive or time.monotonic() < quiet_until[0]:
+                return None
+            answered = False
             payload = encode(messages.roi_request_batch([messages.RoiRequest(seq, "fetch", *region)]))
             try:
                 for reply in svc.session.get(svc.keys.roi_fetch, payload=payload, timeout=args.fetch_timeout_s):
                     if reply.ok is None:
-                        log.info("frame %d: capture cannot fetch %s: %s", seq, region, reply.err.payload.to_string())
+                        why = reply.err.payload.to_string()
+                        if why == "Timeout":  # zenoh's own error reply when nobody answered in time
+                            break
+                        answered = True
+                        log.info("frame %d: capture cannot fetch %s: %s", seq, region, why)
                         return None
+                    answered = True
                     rf = messages.roi_frame_from_batch(decode(reply.ok.payload.to_bytes(), "roi_frame").batch)
                     if rf.seq != seq:
                         return None
@@ -90,6 +122,9 @@ def run(args: argparse.Namespace) -> int:
                     return [(c.x0, c.y0, c.pixels) for c in rf.crops]
             except (MessageError, zenoh.ZError) as exc:
                 log.warning("frame %d: roi_fetch failed: %s", seq, exc)
+            if not answered:
+                quiet_until[0] = time.monotonic() + FETCH_QUIET_S
+                log.warning("frame %d: capture did not answer a fetch; none for %.0f s", seq, FETCH_QUIET_S)
             return None
 
         def on_rois(msg: Message) -> None:
@@ -108,7 +143,7 @@ def run(args: argparse.Namespace) -> int:
                 )
             except FrameError as exc:  # a crop outside the frame
                 raise MessageError("bad_content", f"ROI frame {rf.seq}: {exc}") from None
-            handle(view, rf.seq, rf.t_capture_ns)
+            handle(view, rf.seq, rf.t_capture_ns, "rois")
 
         svc.subscribe("frames", on_frame)
         svc.subscribe("rois", on_rois)

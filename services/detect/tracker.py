@@ -44,6 +44,7 @@ MAX_LOCATED_SIGMA_PX = 1.0  # a fit with a larger uncertainty is not a located c
 _VELOCITY_GAIN = 0.7  # weight of the newest velocity measurement (alpha-beta style smoothing)
 _NOISE_GAIN = 0.1  # weight of the newest frame in the running level-dependent noise estimate
 _PRED_ERR_GAIN = 0.2  # weight of the newest prediction error in its running estimate (ROI margin)
+MAX_PREDICT_FRAMES = 30  # beyond this gap in frame numbers, predict the last position (no velocity)
 ROI_MARGIN_PER_ERR = 6.0  # ROI margin per px of running prediction error (a 6-sigma-like allowance)
 ROI_SETTLE_FRAMES = 8  # frames after an acquisition or a jump that keep the widest ROI margin
 
@@ -400,8 +401,7 @@ class Tracker:
         H, W = self.shape_hw
         for tr in tracks:
             assert tr.corners is not None and tr.ref_spacing_px is not None
-            dseq = max(1, seq - (tr.last_seq if tr.last_seq is not None else seq - 1))
-            pred = tr.corners + tr.velocity * dseq
+            pred = _predict(tr, seq)
             R = self._half_window(tr.ref_spacing_px)
             if (
                 np.any(pred[:, 0] < R)
@@ -638,14 +638,17 @@ class Tracker:
             # also after a jump search: a step then decays out of the velocity within a few frames, while fast
             # steady motion is picked up (and a target heading out of the image is seen to leave it)
             dseq = max(1, seq - tr.last_seq)
-            err = float(np.max(np.hypot(*(xy - (tr.corners + tr.velocity * dseq)).T)))
+            err = float(np.max(np.hypot(*(xy - _predict(tr, seq)).T)))
             if jumped:
                 tr.settled, tr.pred_err_px = 0, err
             else:
                 tr.settled += 1
                 tr.pred_err_px = max(err, _PRED_ERR_GAIN * err + (1.0 - _PRED_ERR_GAIN) * tr.pred_err_px)
-            meas = (xy - tr.corners) / dseq
-            tr.velocity = _VELOCITY_GAIN * meas + (1.0 - _VELOCITY_GAIN) * tr.velocity
+            if dseq <= MAX_PREDICT_FRAMES:
+                meas = (xy - tr.corners) / dseq
+                tr.velocity = _VELOCITY_GAIN * meas + (1.0 - _VELOCITY_GAIN) * tr.velocity
+            else:  # after a long gap the motion in between is unknown: start the velocity again
+                tr.velocity = np.zeros((2, 2))
         else:
             tr.velocity = np.zeros((2, 2))
             tr.settled, tr.pred_err_px = 0, 0.0
@@ -688,3 +691,12 @@ class Tracker:
         clipped = np.column_stack([np.clip(pred[:, 0], 0, W - 1), np.clip(pred[:, 1], 0, H - 1)])
         tr.search_region = _bbox_region(clipped, m, m, self.shape_hw)
         obs[tr.cfg.id] = TargetObservation(tr.cfg.id, TargetStatus.OUT_OF_IMAGE)
+
+
+def _predict(tr: _Track, seq: int) -> F64:
+    """Where ``tr``'s corners are expected in frame ``seq``: constant velocity over a few frames; across a long
+    gap in frame numbers (a restarted capture skips the rest of its reserved block) the last position, which
+    the tracking window or the jump search then corrects."""
+    assert tr.corners is not None
+    dseq = max(1, seq - (tr.last_seq if tr.last_seq is not None else seq - 1))
+    return tr.corners + tr.velocity * dseq if dseq <= MAX_PREDICT_FRAMES else tr.corners.copy()

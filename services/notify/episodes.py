@@ -35,6 +35,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from bridgecam.common.atomic import write_text_atomic
 from bridgecam.schemas.messages import Event
 
 log = logging.getLogger(__name__)
@@ -312,14 +313,7 @@ class EpisodeBook:
 
     def save(self, path: str | os.PathLike[str]) -> None:
         """Write the state atomically (temporary file, fsync, rename)."""
-        p = Path(path)
-        p.parent.mkdir(parents=True, exist_ok=True)
-        tmp = p.with_suffix(p.suffix + ".tmp")
-        with open(tmp, "w", encoding="utf-8") as f:
-            json.dump(self.to_json(), f, indent=1, sort_keys=True)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, p)
+        write_text_atomic(path, json.dumps(self.to_json(), indent=1, sort_keys=True))
 
     def load(self, path: str | os.PathLike[str]) -> int:
         """Read the state saved by :meth:`save` (a missing file is an empty book); returns episodes loaded.

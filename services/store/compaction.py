@@ -431,6 +431,9 @@ def compact_crowded(sink: ParquetSink, paths: Iterable[str], max_files: int = 64
     listing and a reader's open stay cheap) and leaves little for the shutdown compaction to do.
     """
     total = CompactionReport()
+    paths = list(paths)
+    if paths:
+        sink.ensure_recovered()
     for partition in sorted({p.rsplit("/", 1)[0] for p in paths}):
         infos = sink.fs.get_file_info(pafs.FileSelector(partition, allow_not_found=True))
         if sum(1 for i in infos if parse_part_name(i.base_name) is not None) > max_files:

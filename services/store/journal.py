@@ -269,6 +269,8 @@ class Journal:
         self._open_segno = -1
         self._opened_ns = 0
         self._batches_in_segment = 0
+        self._intact_bytes = 0  # length of the open segment up to its last whole, written batch
+        self._unsealed: list[tuple[Path, int, int]] = []  # segments a failed write left open: (path, segno, bytes)
         self._last_sync_ns = clock_ns()
         self._unsynced_batches = 0
         self.appended_batches = 0
@@ -317,6 +319,7 @@ class Journal:
             written = os.fstat(self._fd).st_size - before
             if fsync_now:
                 self._fsync(self._fd)
+            self._intact_bytes = before + written
         except (OSError, pa.ArrowException) as exc:
             # the bytes of this batch are in an unknown state (disk full, EIO on fsync): cut them off, seal what
             # was there before and start the next append in a new segment; this batch is not journaled
@@ -356,10 +359,16 @@ class Journal:
 
     def seal(self) -> Path | None:
         """Seal the open segment (EOS marker, fsync, rename, directory fsync); None if nothing is open."""
+        self._retry_unsealed()
         if self._writer is None or self._open_path is None:
             return None
-        self._writer.close()  # writes the end-of-stream marker
-        self._fsync(self._fd)
+        try:
+            self._writer.close()  # writes the end-of-stream marker
+            self._fsync(self._fd)
+        except (OSError, pa.ArrowException) as exc:
+            # disk full or EIO while writing the marker: cut back to the last whole batch and seal that
+            log.error("journal %s/%s: sealing %s failed (%s)", self.stream, self.source_key, self._open_path, exc)
+            return self._abandon_segment(self._intact_bytes)
         self._close_file()
         sealed = self._open_path.with_name(segment_name(self.stream, self.source_key, self._open_segno, sealed=True))
         os.replace(self._open_path, sealed)
@@ -374,6 +383,7 @@ class Journal:
 
     def sealed_segments(self) -> list[Path]:
         """Sealed segments of this (stream, source), oldest first."""
+        self._retry_unsealed()
         return [p for _, p in self._segments(sealed=True)]
 
     @property
@@ -465,19 +475,35 @@ class Journal:
         meta[META_STREAM] = self.stream.encode()
         meta[META_SOURCE] = self.source_key.encode()
         self._writer_schema = schema.with_metadata(meta)
-        f = io.FileIO(path, "xb")  # unbuffered: every write reaches the OS before the fsync
+        try:
+            f = io.FileIO(path, "xb")  # unbuffered: every write reaches the OS before the fsync
+        except OSError as exc:
+            raise JournalError(f"cannot create segment {path}: {exc}") from exc
+        try:
+            writer = pa.ipc.new_stream(f, self._writer_schema)
+            self._fsync_dir()  # the new directory entry must survive a crash too
+        except (OSError, pa.ArrowException) as exc:
+            # a full disk: no half-written schema is left behind for the next append or for recovery
+            f.close()
+            path.unlink(missing_ok=True)
+            raise JournalError(f"cannot start segment {path}: {exc}") from exc
         self._file = f
         self._fd = f.fileno()
-        self._writer = pa.ipc.new_stream(f, self._writer_schema)
-        self._fsync_dir()  # the new directory entry must survive a crash too
+        self._writer = writer
+        self._intact_bytes = 0
         self._schema = schema
         self._open_path = path
         self._open_segno = segno
         self._opened_ns = self._clock_ns()
         self._batches_in_segment = 0
 
-    def _abandon_segment(self, keep_bytes: int) -> None:
-        """After a failed append: truncate the open segment to ``keep_bytes`` and seal it (or drop it if empty)."""
+    def _abandon_segment(self, keep_bytes: int) -> Path | None:
+        """After a failed write: truncate the open segment to ``keep_bytes`` and seal it (or drop it if empty).
+
+        Truncating frees the torn bytes, so the 8-byte end-of-stream marker nearly always fits even on a full
+        disk; if it does not, the segment is kept open on disk and sealed by a later :meth:`seal` (or by
+        recovery at the next start). Returns the sealed path, or None.
+        """
         path, segno, n = self._open_path, self._open_segno, self._batches_in_segment
         assert path is not None
         try:
@@ -489,21 +515,34 @@ class Journal:
         self._schema = None
         self._open_path = None
         self._close_file()
+        return self._seal_by_repair(path, segno, keep_bytes if n else 0)
+
+    def _seal_by_repair(self, path: Path, segno: int, keep_bytes: int) -> Path | None:
+        sealed = path.with_name(segment_name(self.stream, self.source_key, segno, sealed=True))
         try:
-            if n == 0:
-                path.unlink()
+            if keep_bytes == 0:
+                path.unlink(missing_ok=True)
             else:
                 with open(path, "r+b", buffering=0) as f:
                     f.truncate(keep_bytes)
                     f.seek(keep_bytes)
                     f.write(EOS_MARKER)
                     self._fsync(f.fileno())
-                os.replace(path, path.with_name(segment_name(self.stream, self.source_key, segno, sealed=True)))
+                os.replace(path, sealed)
             self._fsync_dir()
             self.durable_batches = self.appended_batches
             self._unsynced_batches = 0
         except OSError as exc:
-            log.error("journal: could not seal %s after a failed append (%s); recovery at restart will", path, exc)
+            log.error("journal: could not seal %s after a failed write (%s); retried at the next seal", path, exc)
+            self._unsealed.append((path, segno, keep_bytes))
+            return None
+        return sealed if keep_bytes else None
+
+    def _retry_unsealed(self) -> None:
+        """Seal the segments a failed write left open (their intact prefix is known)."""
+        todo, self._unsealed = self._unsealed, []
+        for path, segno, keep_bytes in todo:
+            self._seal_by_repair(path, segno, keep_bytes)
 
     def _sync_open(self, now_ns: int) -> None:
         self._fsync(self._fd)

@@ -319,9 +319,29 @@ class ParquetSink:
         self.dedup_keys = {k: tuple(v) for k, v in (dedup_keys or {}).items()}
         self.rejected_dir = Path(rejected_dir) if rejected_dir is not None else None
         self.stats = CommitReport()
+        self._recovered = False
+        try:
+            self.ensure_recovered()
+        except StoreCommitError as exc:  # the store unreachable at start-up (S3 down): checked again before a commit
+            log.error("store: %s; checked again before the first commit", exc)
+
+    def ensure_recovered(self) -> None:
+        """Finish or undo a compaction a crash interrupted (once, before anything is committed).
+
+        Raises
+        ------
+        StoreCommitError
+            If the store cannot be read (an S3 endpoint down); the next commit tries again.
+        """
+        if self._recovered:
+            return
         from bridgecam.store.compaction import recover  # imports this module
 
-        recover(self)  # finish or undo a compaction a crash interrupted, before anything is committed
+        try:
+            recover(self)
+        except (OSError, pa.ArrowException) as exc:
+            raise StoreCommitError(f"cannot check {self.root} for an interrupted compaction: {exc}") from exc
+        self._recovered = True
 
     # ------------------------------------------------------------------ public API
 
@@ -331,6 +351,7 @@ class ParquetSink:
         A segment that cannot be stored at all (missing bridge/camera/time columns) is moved to the rejected
         directory, counted and logged. Storage failures raise :class:`StoreCommitError` and keep the segment.
         """
+        self.ensure_recovered()
         path = Path(segment)
         contents = read_segment(path)
         report = CommitReport(segments=1, torn_bytes=contents.torn_bytes)
@@ -368,6 +389,7 @@ class ParquetSink:
 
         Rejected rows are counted and logged but not kept; journal them first if they must survive.
         """
+        self.ensure_recovered()
         if isinstance(table, pa.RecordBatch):
             table = pa.Table.from_batches([table])
         report, rejected = self._commit_table(table, stream, source_key)

@@ -20,16 +20,16 @@ from typing import Any
 import pyarrow as pa
 import zenoh
 
+from bridgecam.common.identity import check_identity
 from bridgecam.common.runtime import QOS, Message, Service, best_effort, zenoh_encoding
 from bridgecam.common.svcargs import EXIT_CONFIG, add_service_arguments, load_site_or_exit, make_service
 from bridgecam.schemas import messages
 from bridgecam.schemas.codec import encode
 from bridgecam.schemas.errors import MessageError
-from bridgecam.store.compaction import compact, compact_crowded
+from bridgecam.store.core import Store
 from bridgecam.store.crops import CropKeeper
 from bridgecam.store.fs import filesystem_for
 from bridgecam.store.history import iter_history, query_history
-from bridgecam.store.journal import Journal, parse_segment_name
 from bridgecam.store.parquet_sink import ParquetSink
 
 log = logging.getLogger("bridgecam.store")
@@ -47,6 +47,25 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--commit-s", type=float, default=10.0, help="commit journal segments to Parquet this often")
     p.add_argument("--compact-s", type=float, default=600.0, help="compact the lake this often (and at shutdown)")
     p.add_argument("--fsync", choices=["always", "interval"], default="interval", help="journal fsync policy")
+    p.add_argument(
+        "--commit-retry-max-s",
+        type=float,
+        default=5.0,
+        help="while commits fail (S3 down, disk full), retry after 1, 2, 4, ... s, at most this long",
+    )
+    p.add_argument(
+        "--reserve-mib",
+        type=float,
+        default=256.0,
+        help="free space the journal leaves on its disk for Parquet commits and compaction",
+    )
+    p.add_argument(
+        "--backlog-max-mib",
+        type=float,
+        default=64.0,
+        help="records the journal cannot write (disk full) wait in memory up to this size, then the store "
+        "pushes back on its inbox",
+    )
     p.add_argument("--s3-endpoint", default=None, help="S3-compatible endpoint, e.g. http://127.0.0.1:9000")
     p.add_argument("--s3-region", default=None)
     p.add_argument("--s3-access-key", default=None, help="(default: $AWS_ACCESS_KEY_ID)")
@@ -60,101 +79,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "`bridgecam view --from-store`; 0 keeps none",
     )
     p.add_argument("--crop-max-side-px", type=int, default=256, help="larger crops (search regions) are not kept")
-
-
-class Store:
-    """Journals per (stream, source) + one Parquet sink; pure of Zenoh so it is driven by the service."""
-
-    def __init__(self, sink: ParquetSink, journal_dir: Path, fsync: str) -> None:
-        self.sink = sink
-        self.dir = journal_dir
-        self.fsync = fsync
-        self.journals: dict[tuple[str, str], Journal] = {}
-        self.rows = 0
-        self.lock = threading.Lock()  # the journals (append, seal): held briefly
-        self.commit_lock = threading.Lock()  # one committer at a time (the commit thread, a history query)
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-
-    def recover(self) -> None:
-        """Seal segments a crashed run left open, then commit every sealed segment (nothing accepted is lost)."""
-        self.dir.mkdir(parents=True, exist_ok=True)
-        for p in sorted(self.dir.iterdir()):
-            parsed = parse_segment_name(p.name)
-            if parsed is None:
-                continue
-            stream, source, _segno, sealed = parsed
-            if not sealed and (stream, source) not in self.journals:
-                j = Journal(self.dir, stream, source)
-                if j.recovery.torn_bytes:
-                    log.warning("journal %s/%s: recovered with a torn tail: %s", stream, source, j.recovery)
-                j.seal()
-                j.close()
-        rep = self.sink.commit_pending(self.dir)
-        log.info("startup: committed pending journal segments: %s", rep)
-
-    def append(self, stream: str, source: str, batch: pa.RecordBatch) -> None:
-        with self.lock:
-            key = (stream, source)
-            j = self.journals.get(key)
-            if j is None:
-                j = self.journals[key] = Journal(self.dir, stream, source, fsync=self.fsync, roll_seconds=3600)
-            j.append(batch)
-            self.rows += batch.num_rows
-
-    def commit(self) -> None:
-        """Seal the open segments (briefly holding the journal lock), then commit the sealed ones to Parquet
-        without it: a slow Parquet or S3 write never stops journaling (issue 10). A partition that the commit
-        leaves with more than 64 files is compacted at once."""
-        with self.commit_lock:
-            with self.lock:
-                segments = []
-                for j in self.journals.values():
-                    j.sync_if_due()
-                    if j.open_segment is not None:
-                        j.seal()
-                    segments.extend(j.sealed_segments())
-            paths: list[str] = []
-            for seg in segments:
-                if seg.exists():
-                    paths += self.sink.commit_segment(seg).paths
-            compact_crowded(self.sink, paths)
-
-    def compact(self) -> None:
-        """Merge each partition's small files (one file per stream, camera and hour), off the journaling lock."""
-        with self.commit_lock:
-            compact(self.sink)
-
-    def start_committing(self, period_s: float, compact_period_s: float) -> None:
-        """Commit every ``period_s`` and compact every ``compact_period_s`` on a thread of its own (off the
-        service's worker, which journals)."""
-
-        def loop() -> None:
-            next_compact = time.monotonic() + compact_period_s
-            while not self._stop.wait(period_s):
-                try:
-                    self.commit()
-                    if time.monotonic() >= next_compact:
-                        next_compact = time.monotonic() + compact_period_s
-                        self.compact()
-                except Exception:
-                    log.exception("store: commit failed; the segments stay in the journal and are retried")
-
-        self._thread = threading.Thread(target=loop, name="commit", daemon=True)
-        self._thread.start()
-
-    def close(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join()
-        with self.commit_lock, self.lock:
-            for j in self.journals.values():
-                self.sink.flush(j)
-                j.close()
-            try:
-                compact(self.sink)  # a clean shutdown leaves one file per stream, camera and hour
-            except Exception:  # the data is committed already; compaction is retried at the next start
-                log.exception("store: compaction at shutdown failed")
 
 
 def logical_source(bridge: str, camera: str, msg: Message) -> str:
@@ -233,7 +157,14 @@ def run(args: argparse.Namespace) -> int:
         if args.journal
         else (Path(args.root).parent / "journal" if not args.root.startswith("s3://") else Path("data/journal"))
     )
-    store = Store(ParquetSink(root, fs), journal_dir, args.fsync)
+    store = Store(
+        ParquetSink(root, fs),
+        journal_dir,
+        args.fsync,
+        retry_max_s=args.commit_retry_max_s,
+        backlog_max_bytes=int(args.backlog_max_mib * 1024 * 1024),
+        reserve_bytes=int(args.reserve_mib * 1024 * 1024),
+    )
     store.recover()
     streams = [s for s in args.streams.split(",") if s]
     bridge, camera = site.bridge, site.camera.id
@@ -241,11 +172,14 @@ def run(args: argparse.Namespace) -> int:
     keeper = CropKeeper(args.crop_rate_hz, args.crop_max_side_px) if args.crop_rate_hz > 0 else None
 
     with make_service("store", site, args) as svc:
+        _report_storage(svc, store)
         for stream in streams:
             key = svc.keys.health() if stream == "health" else None
 
             def on_msg(msg: Message, stream: str = stream) -> None:
-                store.append(stream, logical_source(bridge, camera, msg), msg.batch)
+                # bridge and camera from the key the ACL bound to the sender's certificate, never from the payload
+                ident = check_identity(msg.key, msg.batch, msg.stamp.source if msg.stamp else None)
+                store.append(stream, logical_source(ident.bridge, ident.camera, msg), msg.batch)
                 if keeper is not None and stream == "corners":
                     keeper.on_corners(msg.batch)  # where each target is, for the crops
 
@@ -260,6 +194,14 @@ def run(args: argparse.Namespace) -> int:
     return code
 
 
+def _report_storage(svc: Service, store: Store) -> None:
+    """Storage outages become events (queued from the commit thread, published by the worker) and the
+    store's counters go into its health record under ``extra.store``."""
+    store.on_event = lambda kind, subject, message, severity: svc.event(kind, subject, message, severity)
+    store.is_stopping = lambda: svc.stopping
+    svc.add_health(lambda: {"store": store.health()})
+
+
 def _keep_crops(svc: Service, store: Store, bridge: str, camera: str, keeper: CropKeeper) -> None:
     """Journal decimated per-target crops of capture's ``rois`` as the ``crops`` stream (bridgecam.store.crops);
     the keeper learns where the targets are from the ``corners`` this store journals.
@@ -268,13 +210,14 @@ def _keep_crops(svc: Service, store: Store, bridge: str, camera: str, keeper: Cr
     frames; a crop batch whose pixels do not match its header is counted and logged, never stored."""
 
     def on_rois(msg: Message) -> None:
+        ident = check_identity(msg.key, msg.batch, msg.stamp.source if msg.stamp else None)
         try:
-            batch = keeper.take(msg.batch, bridge, camera)
+            batch = keeper.take(msg.batch, ident.bridge, ident.camera)
         except MessageError as exc:
             log.warning("rois seq %s: crops not kept: %s", msg.stamp.seq if msg.stamp else "?", exc)
             return
         if batch is not None:
-            store.append("crops", logical_source(bridge, camera, msg), batch)
+            store.append("crops", logical_source(ident.bridge, ident.camera, msg), batch)
 
     svc.subscribe("rois", on_rois, qos=best_effort("rois"), history=False)
 
@@ -284,7 +227,8 @@ def _serve_history(svc: Service, root: str, fs: Any, bridge: str, camera: str, s
 
     Every reply goes on the same key, so a getter must ask for ``ConsolidationMode.NONE`` (DESIGN.md rule 13;
     ``bridgecam query`` does). Before answering, the journal's tail is committed, so the answer includes every
-    row received so far.
+    row received so far; while commits fail (S3 down, disk full) it holds what is committed, and the failed
+    commit is counted like any other (:mod:`bridgecam.store.core`).
     """
     q = svc.session.declare_queryable(svc.keys.query, zenoh.handlers.FifoChannel(16))
     qos = QOS["history"]

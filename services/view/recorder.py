@@ -364,7 +364,7 @@ class ViewRecorder:
             self._window = None if window_s is None else float(window_s)
         first = _Camera(bridge, camera, targets, units, method, half_window_px)
         self._cams[(bridge, camera)] = first
-        self.blueprint = default_blueprint([first.spec()], window_s=self._window)
+        self.blueprint = default_blueprint([first.spec()], window_s=self._window, follow=True)
         self.rec = rr.RecordingStream(application_id, recording_id=recording_id or f"{bridge}/{camera}")
         self._open_sink(server_memory_limit, web_port, grpc_port, open_browser, viewer_memory_limit)
         self._log_static(first, site_info or {})
@@ -397,7 +397,7 @@ class ViewRecorder:
             return
         cam = _Camera(bridge, camera, targets, units, method, half_window_px)
         self._cams[key] = cam
-        self.blueprint = default_blueprint([c.spec() for c in self._cams.values()], window_s=self._window)
+        self.blueprint = default_blueprint([c.spec() for c in self._cams.values()], window_s=self._window, follow=True)
         with self._lock:
             self._check_open()
             self.rec.send_blueprint(self.blueprint, make_active=False, make_default=True)
