@@ -229,9 +229,18 @@ def lake(args: argparse.Namespace) -> int:
 UPLINKS_MBIT_S = {"LTE uplink, typical field": 5.0, "LTE Cat 4 uplink, peak": 50.0, "5 GHz PtP radio": 100.0}
 
 
+def _ipc_stream(batch: pa.RecordBatch) -> bytes:
+    """``batch`` as one Arrow IPC stream in its own layout (what the codec sends for a message without a packed one)."""
+    sink = pa.BufferOutputStream()
+    with pa.ipc.new_stream(sink, batch.schema) as writer:
+        writer.write_batch(batch)
+    return sink.getvalue().to_pybytes()
+
+
 def wire(args: argparse.Namespace) -> int:
     """Bytes on the wire per target per frame: ROI messages at several margins, and corner observations."""
     from bridgecam.capture.producer import Producer
+    from bridgecam.common.stamps import Stamp
     from bridgecam.detect.frameview import RoiFrame
     from bridgecam.detect.tracker import ROI_SETTLE_FRAMES, Tracker
     from bridgecam.schemas import messages
@@ -239,6 +248,8 @@ def wire(args: argparse.Namespace) -> int:
     from bridgecam.schemas.site import parse_site
     from bridgecam.sim.scenarios import get_scenario, scene_site_config
 
+    # every message also carries its stamp as the Zenoh attachment (source "detect/<instance>", seq, times)
+    stamp_b = len(Stamp("detect/" + "0" * 12, 1, 1, 1).to_bytes())
     scene = get_scenario(args.scenario, n_frames=args.frames)
     base = scene_site_config(scene, bridge="bench").model_dump(mode="json", exclude_none=True)
     rows = []
@@ -247,7 +258,7 @@ def wire(args: argparse.Namespace) -> int:
         site = parse_site(data)
         prod, tracker = Producer(site, n_frames=args.frames, roi=True), Tracker(site)
         n_t = len(site.targets)
-        roi_b, roi_zstd, corner_b, corner_ok, lost, margins = [], [], [], [], 0, []
+        roi_b, roi_zstd, corner_b, corner_logical, corner_ok, lost, margins = [], [], [], [], [], 0, []
         regions = None
         shape_hw = (site.camera.height_px, site.camera.width_px)
         while (cap := prod.next(regions)) is not None:
@@ -264,7 +275,9 @@ def wire(args: argparse.Namespace) -> int:
                 roi_b.append(len(msg))
                 roi_zstd.append(len(pa.Codec("zstd", 1).compress(msg)))
                 lost += n_t - found
-            corner_b.append(len(encode(messages.corners_table(obs, "bench", "cam0"))))
+            corners = messages.corners_table(obs, "bench", "cam0")
+            corner_b.append(len(encode(corners)) + stamp_b)
+            corner_logical.append(len(_ipc_stream(corners)) + stamp_b)
             corner_ok.append(found)
             regions = [r[1:] for r in tracker.rois()]
         per_t = float(np.mean(roi_b)) / n_t
@@ -277,6 +290,7 @@ def wire(args: argparse.Namespace) -> int:
                 "roi_bytes_per_target_frame": per_t,
                 "roi_zstd1_bytes_per_target_frame": float(np.mean(roi_zstd)) / n_t,
                 "corner_bytes_per_target_frame": float(np.mean(corner_b)) / n_t,
+                "corner_logical_layout_bytes_per_target_frame": float(np.mean(corner_logical)) / n_t,
                 "target_frames_lost_steady": lost,
                 "roi_MB_s_at_90fps": per_t * n_t * 90 / 1e6,
             }
@@ -294,6 +308,10 @@ def wire(args: argparse.Namespace) -> int:
             f" {r['roi_bytes_per_target_frame'] * k:18.1f} {r['roi_zstd1_bytes_per_target_frame'] * k:11.1f}"
             f" {r['corner_bytes_per_target_frame'] * k:14.2f}"
         )
+    print(
+        f"corners in the logical 26-field layout (not packed, schemas/wire.py): "
+        f"{rows[0]['corner_logical_layout_bytes_per_target_frame']:.0f} B/target"
+    )
     print("uplinks (quoted, not measured): " + ", ".join(f"{k} {v:.0f} Mbit/s" for k, v in UPLINKS_MBIT_S.items()))
     RESULTS.mkdir(exist_ok=True)
     out = {"scenario": args.scenario, "frames": args.frames, "rows": rows, "uplinks_mbit_s": UPLINKS_MBIT_S}
@@ -313,7 +331,7 @@ def main() -> int:
     pl.add_argument("--reuse", action="store_true", help="query an existing lake instead of building it")
     pl.set_defaults(fn=lake)
     pw = sub.add_parser("wire", help="bytes per target per frame on the wire: ROI at several margins, corners")
-    pw.add_argument("--scenario", default="two-span")
+    pw.add_argument("--scenario", default="three-span", help="three-span: 10 targets")
     pw.add_argument("--frames", type=int, default=60)
     pw.add_argument(
         "--margins", type=int, nargs="+", default=[64, 24], help="widest ROI margins (roi_margin_px) to compare"

@@ -5,6 +5,9 @@ with the ``bridgecam.schema`` / ``bridgecam.version`` metadata of :mod:`bridgeca
 Decoding is zero-copy: ``pa.ipc.open_stream(pa.py_buffer(payload))`` gives arrays whose buffers lie inside
 ``payload``.
 
+A message that has a packed layout (:mod:`bridgecam.schemas.wire`: ``corners``) is sent in it and unpacked on
+decode, so a receiver always gets the logical schema.
+
 Every way a payload can be wrong ends in :class:`MessageError` with a ``kind`` a service can count, never in
 another exception type.
 """
@@ -18,6 +21,7 @@ import pyarrow as pa
 
 from bridgecam.schemas.errors import MESSAGE_ERROR_KINDS, MessageError
 from bridgecam.schemas.messages import LEGACY_SCHEMAS, SCHEMA_KEY, SCHEMA_VERSIONS, SCHEMAS, VERSION_KEY, upgrade
+from bridgecam.schemas.wire import LAYOUT_KEY, PACKED, PACKED_SCHEMAS, is_packed, pack, unpack
 
 __all__ = ["ENCODING", "MESSAGE_ERROR_KINDS", "Decoded", "MessageError", "decode", "encode"]
 
@@ -47,7 +51,12 @@ def _identify(schema: pa.Schema) -> tuple[str, str]:
     if name not in SCHEMAS:
         raise MessageError("unknown_schema", f"unknown schema {name[:64]!r}")
     version = raw_version.decode("utf-8", "replace") if raw_version is not None else ""
-    if version == SCHEMA_VERSIONS[name]:
+    if is_packed(schema):
+        if meta[LAYOUT_KEY] != PACKED or (name, version) not in PACKED_SCHEMAS:
+            layout = meta[LAYOUT_KEY].decode("utf-8", "replace")[:16]
+            raise MessageError("schema_mismatch", f"{name} version {version[:16]!r} has no layout {layout!r}")
+        registered = PACKED_SCHEMAS[(name, version)]
+    elif version == SCHEMA_VERSIONS[name]:
         registered = SCHEMAS[name]
     elif (name, version) in LEGACY_SCHEMAS:
         registered = LEGACY_SCHEMAS[(name, version)]
@@ -66,9 +75,11 @@ def encode(batch: pa.RecordBatch) -> bytes:
 
     Raises MessageError (``unknown_schema``/``wrong_version``/``schema_mismatch``) if the batch is not a
     registered message, so nothing unreadable is ever published. A batch of an older version that this build
-    still reads is sent as it is (a test stands in for an older producer that way).
+    still reads is sent as it is (a test stands in for an older producer that way); a message with a packed
+    layout is sent packed.
     """
     _identify(batch.schema)
+    batch = pack(batch) or batch
     sink = pa.BufferOutputStream()
     with pa.ipc.new_stream(sink, batch.schema) as writer:
         writer.write_batch(batch)
@@ -143,6 +154,8 @@ def _decode_stream(buf: pa.Buffer, expected: str | Collection[str] | None) -> De
     for field, column in zip(batch.schema, batch.columns, strict=True):
         if column.null_count:
             raise MessageError("bad_content", f"{name}.{field.name} has {column.null_count} null(s)")
-    if version != SCHEMA_VERSIONS[name]:
+    if is_packed(batch.schema):
+        batch = unpack(batch)
+    elif version != SCHEMA_VERSIONS[name]:
         batch = upgrade(batch, name)
     return Decoded(name=name, version=version, batch=batch)

@@ -492,6 +492,44 @@ def two_span(
     )
 
 
+def three_span(
+    *,
+    n_frames: int = 1800,
+    seed: int = 2311,
+    motion_scale: float = 1.0,
+    haze: bool | HazeModel | None = False,
+    **kw: Any,
+) -> Scene:
+    """Ten targets (issue 9's load): three spans, four pier references, two measuring plates per span, at
+    40 ... 100 m: P1 | A1 A2 | P2 | B1 B2 | P3 | C1 C2 | P4."""
+    spec = CameraSpec()
+    depths = list(np.linspace(40.0, 100.0, 10))
+    ids = ["P1", "A1", "A2", "P2", "B1", "B2", "P3", "C1", "C2", "P4"]
+    roles = ["reference" if i.startswith("P") else "measuring" for i in ids]
+    layout = _line_layout(10, spec, "right", x_span=(0.45, 0.0), y_span=(0.40, -0.40))
+    targets = _targets_from_layout(spec, ids, roles, depths, layout)
+    ref = outdoor(50, 40, n_frames=n_frames, seed=seed, motion_scale=motion_scale)
+    units = [
+        UnitSpec("S1", ("P1", "P2"), ("A1", "A2")),
+        UnitSpec("S2", ("P2", "P3"), ("B1", "B2")),
+        UnitSpec("S3", ("P3", "P4"), ("C1", "C2")),
+    ]
+    return Scene(
+        camera=spec.model(),
+        fps=ref.fps,
+        n_frames=n_frames,
+        targets=targets,
+        camera_motion=ref.camera_motion,
+        haze=_haze(haze),
+        seed=seed,
+        name="three-span",
+        camera_spec=spec,
+        units=units,
+        description=three_span.__doc__ or "",
+        **kw,
+    )
+
+
 def clear_two_ref(
     *,
     n_frames: int = 900,
@@ -636,6 +674,7 @@ SCENARIOS: dict[str, Callable[..., Scene]] = {
     "both-sides": both_sides,
     "three-refs": three_refs,
     "two-span": two_span,
+    "three-span": three_span,
     "conventional": conventional,
     "clear-two-ref": clear_two_ref,
     "out-of-plane-roll": out_of_plane_roll,

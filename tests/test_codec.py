@@ -6,7 +6,7 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
-from bridgecam.schemas import codec
+from bridgecam.schemas import codec, wire
 from bridgecam.schemas import messages as m
 from bridgecam.schemas.codec import MessageError
 from bridgecam.schemas.types import CameraMotion, Displacement, FrameObservations, TargetObservation, TargetStatus
@@ -400,3 +400,87 @@ def test_upgrade_fills_the_new_fields_of_older_rows_read_together_with_newer_one
     assert up.column("alarm").to_pylist() == ["raised", ""]
     assert up.column("alarm_threshold").null_count == 0
     assert codec.decode(codec.encode(up)).batch.num_rows == 2
+
+
+# ------------------------------------------------------------------------------------------- packed layout
+
+
+def _ten_targets() -> FrameObservations:
+    rng = np.random.default_rng(3)
+    targets = {}
+    for i in range(10):
+        tid = f"T{i + 1:02d}"
+        targets[tid] = TargetObservation(
+            target_id=tid,
+            status=TargetStatus.OK if i else TargetStatus.LOST,
+            corners_xy_px=rng.uniform(0, 4096, (2, 2)),
+            sigma_xy_px=rng.uniform(0.001, 0.01, (2, 2)),
+            contrast_dn=rng.uniform(40, 200, 2),
+            blur_px=rng.uniform(0.5, 2.5, 2),
+            residual_dn=rng.uniform(0.5, 3, 2),
+            angles_rad=rng.uniform(-3.1, 3.1, (2, 2)),
+        )
+    return FrameObservations(seq=2**40 + 7, t_capture_ns=1_766_390_000_123_456_789, targets=targets)
+
+
+def test_corners_travel_packed_and_decode_to_the_logical_schema_bit_for_bit() -> None:
+    batch = m.corners_table(_ten_targets(), "b01", "cam0", t_detect_ns=11)
+    payload = codec.encode(batch)
+    on_wire = pa.ipc.open_stream(pa.py_buffer(payload)).read_all()  # what an independent reader sees
+    assert on_wire.schema.metadata[wire.LAYOUT_KEY] == wire.PACKED
+    assert on_wire.schema.metadata[m.SCHEMA_KEY] == b"corners"
+    assert "values" in on_wire.schema.names and "status_name" not in on_wire.schema.names
+    dec = codec.decode(payload)
+    assert dec.name == "corners" and dec.version == m.SCHEMA_VERSIONS["corners"]
+    assert dec.batch.schema.equals(m.CORNERS, check_metadata=True)
+    assert dec.batch.serialize().equals(batch.serialize())  # bitwise, NaN included, status_name rebuilt
+    assert len(payload) < len(_raw_stream(batch))
+
+
+def test_a_ten_target_corners_message_is_under_400_bytes_per_target() -> None:
+    """Issue 9: pier-side detect sends corner observations, <= 400 B per target per frame with 10 targets."""
+    payload = codec.encode(m.corners_table(_ten_targets(), "b01", "cam0"))
+    assert len(payload) / 10 <= 400, len(payload)
+
+
+def test_the_unpacked_layout_still_decodes() -> None:
+    """A producer that sends the logical layout (an older build) is read the same."""
+    batch = m.corners_table(_observations(), "b01", "cam0", t_detect_ns=5)
+    dec = codec.decode(_raw_stream(batch))
+    assert dec.batch.serialize().equals(batch.serialize())
+
+
+def test_a_packed_message_with_a_null_value_or_an_unknown_status_is_bad_content() -> None:
+    packed = wire.pack(m.corners_table(_observations(), "b01", "cam0", t_detect_ns=5))
+    assert packed is not None
+    values = packed.column("values")
+    flat = values.flatten().to_pylist()
+    flat[3] = None
+    with_null = pa.FixedSizeListArray.from_arrays(pa.array(flat, pa.float64()), len(wire.PACKED_VALUES))
+    cols = list(packed.columns)
+    cols[packed.schema.get_field_index("values")] = with_null
+    assert _rejected(_raw_stream(pa.RecordBatch.from_arrays(cols, schema=packed.schema))).kind == "bad_content"
+    cols = list(packed.columns)
+    cols[packed.schema.get_field_index("status")] = pa.array([0, 99], pa.int8())
+    assert _rejected(_raw_stream(pa.RecordBatch.from_arrays(cols, schema=packed.schema))).kind == "bad_content"
+
+
+def test_an_unknown_layout_or_a_packed_old_version_is_rejected() -> None:
+    packed = wire.pack(m.corners_table(_observations(), "b01", "cam0", t_detect_ns=5))
+    assert packed is not None
+    assert _rejected(_raw_stream(_replace_metadata(packed, bridgecam_layout=b"zipped"))).kind == "schema_mismatch"
+    assert _rejected(_raw_stream(_replace_metadata(packed, bridgecam_version=b"1"))).kind == "schema_mismatch"
+    logical = m.corners_table(_observations(), "b01", "cam0", t_detect_ns=5)
+    assert _rejected(_raw_stream(_replace_metadata(logical, bridgecam_layout=b"packed"))).kind == "schema_mismatch"
+
+
+def test_only_a_valid_current_corners_batch_is_packed() -> None:
+    assert wire.pack(sample_batches()["displacements"]) is None
+    old = _as_version_1(m.corners_table(_observations(), "b", "c", t_detect_ns=1), "corners")
+    assert wire.pack(old) is None
+    good = m.corners_table(_observations(), "b", "c", t_detect_ns=1)
+    cols = list(good.columns)
+    cols[good.schema.get_field_index("c0_x_px")] = pa.array([None, 1.0], pa.float64())
+    with_null = pa.RecordBatch.from_arrays(cols, schema=good.schema)
+    assert wire.pack(with_null) is None
+    assert _rejected(codec.encode(with_null)).kind == "bad_content"  # sent as it is, so the receiver rejects it

@@ -20,6 +20,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from bridgecam.schemas import messages as m
+from bridgecam.schemas import wire
 from bridgecam.schemas.codec import MessageError, decode, encode
 from bridgecam.schemas.messages import Event, RoiCrop, RoiRequest
 from bridgecam.schemas.types import (
@@ -142,6 +143,8 @@ def test_wrong_values_in_a_well_formed_message_raise_only_message_error(name: st
     """Column values replaced (NaN/inf, negative or disagreeing sizes, seq backwards, another type), schema
     name or version changed, rows duplicated or dropped: the Arrow stream is valid, its content may not be."""
     batch = SAMPLES[name][0](data.draw(st.integers(-(2**40), 2**40)))
+    if name == "corners" and data.draw(st.booleans()):
+        batch = wire.pack(batch) or batch  # the layout corners travel in (bridgecam.schemas.wire)
     cols = list(batch.columns)
     fields = list(batch.schema)
     for _ in range(data.draw(st.integers(1, 3))):
@@ -154,11 +157,13 @@ def test_wrong_values_in_a_well_formed_message_raise_only_message_error(name: st
             fields[k] = pa.field(fields[k].name, arr.type)
         cols[k] = arr
     meta = dict(batch.schema.metadata or {})
-    change = data.draw(st.sampled_from(["none", "name", "version", "drop_meta"]))
+    change = data.draw(st.sampled_from(["none", "name", "version", "layout", "drop_meta"]))
     if change == "name":
         meta[b"bridgecam.schema"] = data.draw(st.sampled_from([b"displacements", b"corners", b"frame", b"nope", b""]))
     elif change == "version":
         meta[b"bridgecam.version"] = data.draw(st.sampled_from([b"0", b"2", b"-1", b"x", b""]))
+    elif change == "layout":
+        meta[wire.LAYOUT_KEY] = data.draw(st.sampled_from([wire.PACKED, b"x", b""]))
     elif change == "drop_meta":
         meta = {}
     schema = pa.schema(fields, metadata=meta)
