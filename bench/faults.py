@@ -253,6 +253,7 @@ class CutProxy:
         self._conns: list[socket.socket] = []
         self.accepted = 0
         self.refused = 0
+        self.bytes = {"up": 0, "down": 0}  # relayed pier -> central ("up") and central -> pier, TLS included
         self._thread = threading.Thread(target=self._accept, name="cut-proxy", daemon=True)
         self._thread.start()
 
@@ -277,15 +278,17 @@ class CutProxy:
                 s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             with self._lock:
                 self._conns += [a, b]
-            threading.Thread(target=self._pump, args=(a, b), daemon=True).start()
-            threading.Thread(target=self._pump, args=(b, a), daemon=True).start()
+            threading.Thread(target=self._pump, args=(a, b, "up"), daemon=True).start()
+            threading.Thread(target=self._pump, args=(b, a, "down"), daemon=True).start()
 
-    def _pump(self, src: socket.socket, dst: socket.socket) -> None:
+    def _pump(self, src: socket.socket, dst: socket.socket, direction: str) -> None:
         try:
             while data := src.recv(1 << 16):
                 if self._cut.is_set():
                     continue  # black hole: read and discard (a closed connection ends this loop instead)
                 dst.sendall(data)
+                with self._lock:
+                    self.bytes[direction] += len(data)
         except OSError:
             pass
         for s in (src, dst):
@@ -342,6 +345,18 @@ class LinkCutResult:
     missing: list[int]
     live_during: float | None = None  # share of the frames captured during the fault that arrived meanwhile
     measured: float | None = None  # share of the stored displacement rows with a value (not a lost target)
+    detect_at: str = "central"  # where detect ran: "central" (capture sends regions) or "pier" (corners)
+    targets: int = 0
+    link_bytes_up: int | None = None  # pier -> central through the link's proxy (TLS records included)
+    link_bytes_down: int | None = None
+    fps: float | None = None
+
+    @property
+    def link_bytes_per_target_frame(self) -> float | None:
+        """Pier -> central bytes on the link per target and frame: everything, thumbnails, health and events too."""
+        if self.link_bytes_up is None or not self.frames or not self.targets:
+            return None
+        return self.link_bytes_up / self.frames / self.targets
 
 
 def _link_site(work: Path, fps: float, bridge: str = "cut") -> Path:
@@ -372,20 +387,23 @@ def _peak_rss_mb(pid: int) -> float | None:
 
 
 PIPELINE_FAULTS = (
-    "link-cut", "kill-capture", "kill-detect", "kill-compensate", "kill-store", "kill-view", "kill-router-pier",
+    "none", "link-cut", "kill-capture", "kill-detect", "kill-compensate", "kill-store", "kill-view", "kill-router-pier",
     "kill-router-central", "router-down", "slow-store", "slow-view",
 )  # fmt: skip
 ROOT = HERE.parent
 
 
-def _secure_router_args(tls: Path, role: str, listen: list[str], connect: str | None) -> list[str]:
-    """``bridgecam router`` arguments for the deploy/ profile of ``role`` (pier, central) with the test PKI."""
+def _secure_router_args(
+    tls: Path, role: str, listen: list[str], connect: str | None, cert: str = "bridge-b01"
+) -> list[str]:
+    """``bridgecam router`` arguments for the deploy/ profile of ``role`` (pier, central) with the test PKI; the pier
+    presents certificate ``cert``."""
     conf = ROOT / "deploy" / "profiles" / f"{role}.json5"
     certs = (
         {"root_ca_certificate": "ca.pem", "listen_private_key": "router.key", "listen_certificate": "router.pem"}
         if role == "central"
-        else {"root_ca_certificate": "ca.pem", "connect_private_key": "bridge-b01.key",
-              "connect_certificate": "bridge-b01.pem"}
+        else {"root_ca_certificate": "ca.pem", "connect_private_key": f"{cert}.key",
+              "connect_certificate": f"{cert}.pem"}
     )  # fmt: skip
     args = ["router", "--config", str(conf)]
     for ep in listen:
@@ -438,6 +456,8 @@ def run_pipeline(
     spool: bool = True,
     blackhole: bool = False,
     tail_s: float | None = None,
+    detect_at: str = "central",
+    wan: bool = False,
 ) -> LinkCutResult:
     """One fault on the whole pier/central pipeline while capture streams at the camera's rate.
 
@@ -456,7 +476,14 @@ def run_pipeline(
     central arrival of the frame captured then (link cut: the frame at which capture's spool caught up);
     ``live_during`` the share of the frames captured during the fault that reached the central watcher then.
     ``spool=False`` runs capture without its spool (what a cut loses). ``work_dir`` keeps logs and data.
+    ``detect_at="pier"`` runs detect at the pier too (docs/deployment.md section 2b; secure: as bridge ``b03``,
+    which the inventory gives that role), so only corners, thumbnails, events and health cross the link; fault
+    ``none`` streams without a fault. The proxy counts the link's bytes both ways. ``wan`` turns shared memory
+    off in both routers, as it is between two hosts: on one host zenoh hands a large message (ROI frames) from
+    router to router through shared memory, and only a reference crosses the link.
     """
+    if detect_at not in ("central", "pier"):
+        raise ValueError(f"detect_at must be 'central' or 'pier', not {detect_at!r}")
     if fault not in PIPELINE_FAULTS:
         raise ValueError(f"unknown pipeline fault {fault!r}; one of {PIPELINE_FAULTS}")
     timed = fault in ("link-cut", "router-down", "slow-store", "slow-view")
@@ -468,7 +495,8 @@ def run_pipeline(
     with tempfile.TemporaryDirectory(prefix=f"faults-{fault}-") as tmp:
         work = Path(work_dir or tmp)
         (work / "logs").mkdir(parents=True)
-        bridge = "b01" if secure else "cut"  # the inventory's bridge: the ACL knows no other
+        # the inventory's bridges (deploy/inventory.toml): b01 sends regions, b03 runs detect at its pier
+        bridge = ("b03" if detect_at == "pier" else "b01") if secure else "cut"
         site_path = _link_site(work, fps, bridge)
         central, central_lo, pier = free_port(), free_port(), free_port()
         proxy = CutProxy(central, blackhole=blackhole)
@@ -483,8 +511,13 @@ def run_pipeline(
             c_ep = f"tcp/127.0.0.1:{central_lo}"  # the central services: loopback TCP (the ACL's local subject)
             router_args = {
                 "router-central": _secure_router_args(tls, "central", [f"tls/127.0.0.1:{central}", c_ep], None),
-                "router-pier": _secure_router_args(tls, "pier", [p_ep], f"tls/localhost:{proxy.port}"),
+                "router-pier": _secure_router_args(
+                    tls, "pier", [p_ep], f"tls/localhost:{proxy.port}", cert=f"bridge-{bridge}"
+                ),
             }
+            if wan:
+                for args in router_args.values():
+                    args += ["--cfg", "transport/shared_memory/enabled:false"]
         else:
             c_ep = f"tcp/127.0.0.1:{central}"
             router_args = {
@@ -500,12 +533,15 @@ def run_pipeline(
             "store": ["store", site_s, "--connect", c_ep, "--root", str(work / "store"), "--commit-s", "2",
                       "--journal", str(work / "journal")],
             "compensate": ["compensate", site_s, "--connect", c_ep, "--state-dir", str(work / "compensate")],
-            "detect": ["detect", site_s, "--connect", c_ep],
+            "detect": ["detect", site_s, "--connect", p_ep if detect_at == "pier" else c_ep],
             "view": ["view", site_s, "--connect", c_ep, "--sink", f"rrd:{work / 'view.rrd'}"],
             "capture": ["capture", site_s, "--connect", p_ep, "--roi", "--frames", str(n), "--pace", "realtime",
                         "--state-dir", str(work / "capture"),
                         *(["--spool-dir", str(work / "spool")] if spool else []), *max_bytes],
         }  # fmt: skip
+        from bridgecam.schemas.site import load_site
+
+        n_targets = len(load_site(site_path).targets)
 
         def start(name: str) -> None:
             with open(work / "logs" / f"{name}.log", "ab") as f:
@@ -539,8 +575,6 @@ def run_pipeline(
             start("router-pier")
             for name in ("store", "compensate", "detect", "view"):
                 start(name)
-            from bridgecam.schemas.site import load_site
-
             keys = Keys(load_site(site_path).bridge, load_site(site_path).camera.id)
             conf = zenoh_config({"connect": [c_ep]}, env={})
             with Service("watch", keys, conf, instance="faults") as watch:
@@ -634,6 +668,7 @@ def run_pipeline(
         stored_spool = _stored_events(work / "store", "spool")
         name = fault + (f"-{fault_s:g}s" if timed else "")
         name += ("-blackhole" if blackhole else "") + ("" if spool else "-nospool") + ("-secure" if secure else "")
+        name += ("-pier-detect" if detect_at == "pier" else "") + ("-wan" if wan else "")
         return LinkCutResult(
             fault=name,
             frames=n,
@@ -652,6 +687,11 @@ def run_pipeline(
             missing=sorted(set(range(n)) - seqs)[:10],
             live_during=round(live, 3) if live is not None else None,
             measured=_measured_share(work / "store"),
+            detect_at=detect_at,
+            targets=n_targets,
+            link_bytes_up=proxy.bytes["up"],
+            link_bytes_down=proxy.bytes["down"],
+            fps=fps,
         )
 
 
@@ -685,6 +725,13 @@ def _wait(pred: Callable[[], bool], timeout_s: float, proc: subprocess.Popen[byt
     return time.monotonic()
 
 
+def _as_row(r: FaultResult | LinkCutResult) -> dict[str, Any]:
+    row = asdict(r)
+    if isinstance(r, LinkCutResult):
+        row["link_bytes_per_target_frame"] = r.link_bytes_per_target_frame
+    return row
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--faults", default=None, help="comma-separated (default: every fault of the chosen topology)")
@@ -702,6 +749,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-spool", action="store_true", help="link-cut: capture without its spool (the baseline)")
     p.add_argument("--blackhole", action="store_true", help="link-cut: discard traffic instead of closing the link")
     p.add_argument("--tail-s", type=float, default=None, help="link-cut: capture's --spool-tail-s")
+    p.add_argument("--wan", action="store_true", help="pipeline: no shared memory between the routers (two hosts)")
+    p.add_argument(
+        "--detect-at",
+        choices=["central", "pier"],
+        default="central",
+        help="pipeline: where detect runs (pier: only corners cross the link; docs/deployment.md 2b)",
+    )
     p.add_argument("--storage-down-s", type=float, default=60.0, help="s3-down, disk-full: how long the fault lasts")
     p.add_argument("--out", default=str(HERE / "results" / "faults.json"))
     p.add_argument("--keep", default=None, help="pipeline faults: keep each run's logs and data in KEEP/<fault>")
@@ -726,7 +780,7 @@ def main(argv: list[str] | None = None) -> int:
             keep = Path(a.keep) / f if a.keep else None
             r: FaultResult | LinkCutResult = run_pipeline(
                 f, fault_s, secure=a.secure, spool=not a.no_spool, blackhole=a.blackhole, tail_s=a.tail_s,
-                work_dir=keep,
+                work_dir=keep, detect_at=a.detect_at, wan=a.wan,
             )  # fmt: skip
         else:
             r = run_fault(f, a.seconds, a.rate_hz, a.down_s)
@@ -740,6 +794,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"  dropped(counted) {r.frames_dropped}  spooled {r.spooled}  resent-dup {r.resent_dup}"
                 f"  spool-events {r.spool_events}  spool-peak-MB {r.spool_peak_mb}  live-during {r.live_during}"
                 f"  measured {r.measured}"
+                f"  link-up B/target/frame {r.link_bytes_per_target_frame or 0:.0f}"
                 f"  peak-rss-MB {rss}"
             )
         print(f"{r.fault:16} {r.frames:7d} {r.stored_frames:7d} {r.lost:5d} {r.dup:5d} {rec}{miss}{more}", flush=True)
@@ -749,7 +804,7 @@ def main(argv: list[str] | None = None) -> int:
     old = json.loads(out.read_text()).get("results", []) if out.exists() else []
     ran = {r.fault for r in results} | {r.fault for r in storage}
     kept = [r for r in old if r.get("fault") not in ran]
-    new = [asdict(r) for r in results] + [asdict(r) for r in storage]
+    new = [_as_row(r) for r in results] + [asdict(r) for r in storage]
     out.write_text(json.dumps({"args": vars(a), "results": kept + new}, indent=2))
     ok = all(r.lost == 0 and r.dup == 0 for r in results) and all(r.lost == 0 and r.dup == 0 for r in storage)
     return 0 if ok else 1

@@ -79,6 +79,23 @@ def test_an_inventory_without_bridges_or_with_an_unknown_viewer_bridge_is_refuse
         )
 
 
+def test_a_pier_that_runs_detect_is_granted_its_corners_and_no_regions() -> None:
+    with pytest.raises(InventoryError, match="detect = 'both'"):
+        parse_inventory({"bridges": [{"id": "b01", "detect": "both"}]})
+    acl = access_control(parse_inventory({"bridges": [{"id": "b01"}, {"id": "b03", "detect": "pier"}]}))
+    rules = {r["id"]: r for r in acl["rules"]}
+    assert rules["pier-b03-put"]["key_exprs"] == [
+        f"bridgecam/b03/*/{s}" for s in ("corners", "thumbnails", "events", "health/capture", "health/detect")
+    ]
+    assert "bridgecam/b03/*/@live/detect/*" in rules["pier-b03-token"]["key_exprs"]
+    assert "bridgecam/b03/*/corners/@adv/**" in rules["pier-b03-adv"]["key_exprs"]
+    # nothing is sent to it, nothing asks its capture for pixels, and no central subscription to regions goes out
+    assert not {"pier-b03-receive", "pier-b03-fetch", "pier-b03-fetch-in"} & set(rules)
+    assert "bridgecam/b03/*/rois" not in rules["pier-b03-declare-out"]["key_exprs"]
+    assert rules["pier-b01-declare-out"]["key_exprs"] == ["bridgecam/b01/**"]  # detect central: all of it
+    assert {"pier-b01-receive", "pier-b01-fetch"} <= set(rules)
+
+
 def test_each_role_may_do_only_what_it_needs(tmp_path: Path) -> None:
     import tomllib
 

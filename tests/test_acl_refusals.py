@@ -142,6 +142,36 @@ def test_a_pier_certificate_may_not_put_on_another_bridges_keys(central: Central
         assert not {"bridgecam/b01/cam0/events", "bridgecam/b01/cam0/rois"} & seen.keys()
 
 
+def test_a_pier_that_runs_detect_sends_its_corners_and_its_regions_never_cross_the_link(central: Central) -> None:
+    """Bridge b03 runs detect at its pier (``detect = "pier"`` in deploy/inventory.toml): its corners reach a
+    central subscriber; its regions do not, and the central subscription to them is not even let out to the
+    pier, so the pier's publisher of regions has no match and zenoh drops them at the source (no link bytes)."""
+    seen = Seen()
+    with (
+        local(central) as store,
+        pier(central, "bridge-b03") as b03,
+        store.declare_subscriber("bridgecam/b03/cam0/corners", seen),
+        store.declare_subscriber("bridgecam/b03/cam0/rois", seen),
+        store.declare_subscriber("bridgecam/b03/cam0/displacements", seen),
+        b03.declare_publisher("bridgecam/b03/cam0/rois") as rois,
+        b03.declare_publisher("bridgecam/b03/cam0/corners") as corners,
+    ):
+        assert wait_until(lambda: corners.matching_status.matching)  # the central corners subscription is known
+        assert not rois.matching_status.matching  # ... and the one to the regions never came out to the pier
+
+        def round_trip() -> bool:
+            rois.put(b"regions")
+            b03.put("bridgecam/b03/cam0/displacements", b"forged")
+            corners.put(b"own")
+            return "bridgecam/b03/cam0/corners" in seen.keys()
+
+        assert wait_until(round_trip)
+        assert seen.keys() == {"bridgecam/b03/cam0/corners"}
+    with local(central) as store, pier(central) as b01, store.declare_subscriber("bridgecam/b01/cam0/rois", seen):
+        with b01.declare_publisher("bridgecam/b01/cam0/rois") as b01_rois:  # control: b01's detect is central
+            assert wait_until(lambda: b01_rois.matching_status.matching)
+
+
 def test_a_pier_may_not_serve_the_history_queryable_but_serves_roi_fetch(central: Central) -> None:
     asked: list[str] = []
 

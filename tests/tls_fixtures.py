@@ -15,7 +15,7 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-LEAVES = ("router", "bridge-b01", "bridge-b02", "bridgecam-central", "view-ops", "stranger")
+LEAVES = ("router", "bridge-b01", "bridge-b02", "bridge-b03", "bridgecam-central", "view-ops", "stranger")
 
 
 def _write_key(path: Path, key: ec.EllipticCurvePrivateKey) -> None:

@@ -9,6 +9,12 @@ Names (mTLS); ZIDs are not authenticated and never used. Keys: ``bridgecam/<brid
   ``@adv`` cache space and capture's ``roi_fetch`` (so never the ``history`` queryable), nor send a query
   other than its advanced subscriber's cache queries (so never ``compensate/rebaseline`` or ``notify/ack``).
   Its liveliness tokens are capture's only.
+- **pier with detect** (``detect = "pier"`` in the bridge's inventory entry; docs/deployment.md section 2b):
+  capture and detect run at the pier, and only what detect and capture produce for central crosses the link —
+  ``corners``, ``thumbnails``, ``events``, ``health/capture``, ``health/detect``, with the ``@adv`` cache space of
+  corners and events and the liveliness tokens of both. Regions, frames and ``roi_requests`` stay on the pier:
+  a central subscription to them is not let out to the pier, so a viewer asking for crops costs the link
+  nothing (``roi_fetch`` is asked at the pier too, and is not granted over the link).
 - **central** (compute, store; CN ``bridgecam-central`` by default, or the loopback ``tcp`` interface): all
   of ``bridgecam/**``.
 - **viewer** / analytics: read-only — subscribe, query the store's ``history``, liveliness queries; never put,
@@ -31,6 +37,7 @@ Inventory (TOML)::
 
     [[bridges]]
     id = "b01"                      # pier CN defaults to "bridge-b01"
+    detect = "central"              # or "pier": detect runs at the pier and only corners cross the link
 
     [[viewers]]
     id = "ops"
@@ -53,13 +60,35 @@ PIER_SERVICES = ("capture",)  # the services that run at a pier (docs/deployment
 PIER_PUTS = ("frames", "rois", "thumbnails", "events", *(f"health/{s}" for s in PIER_SERVICES))
 PIER_RECEIVES = ("roi_requests",)
 PIER_ADVANCED = ("events", "roi_requests")  # the pier's advanced publisher (events) and subscriber (roi_requests)
-# wildcard-over-bridges forms of what a pier produces, as central subscribers declare them (see access_control)
-ANY_BRIDGE_SUBSCRIPTIONS = [
-    *(f"bridgecam/*/*/{s}" for s in PIER_PUTS),
-    "bridgecam/*/*/health/*",
-]
-ANY_BRIDGE_ADVANCED = [f"bridgecam/*/*/{s}/@adv/**" for s in PIER_ADVANCED if s in PIER_PUTS]
 LIVE = ("liveliness_token", "liveliness_query", "declare_liveliness_subscriber")
+DETECT_AT = ("central", "pier")
+
+
+@dataclass(frozen=True)
+class PierRole:
+    """What a pier runs and what crosses its link, by where detect runs (``detect`` in the inventory)."""
+
+    services: tuple[str, ...]
+    puts: tuple[str, ...]  # streams the pier publishes to central
+    receives: tuple[str, ...]  # streams central publishes to the pier
+    advanced: tuple[str, ...]  # streams whose zenoh-ext advanced publisher or subscriber is at the pier
+    fetch: bool  # whether central asks the pier's capture for more pixels (detect central)
+
+    @property
+    def own_advanced(self) -> tuple[str, ...]:
+        return tuple(s for s in self.advanced if s in self.puts)
+
+
+PIER_ROLES: dict[str, PierRole] = {
+    "central": PierRole(PIER_SERVICES, PIER_PUTS, PIER_RECEIVES, PIER_ADVANCED, fetch=True),
+    "pier": PierRole(
+        ("capture", "detect"),
+        ("corners", "thumbnails", "events", "health/capture", "health/detect"),
+        (),
+        ("corners", "events"),
+        fetch=False,
+    ),
+}
 
 
 class InventoryError(ValueError):
@@ -73,6 +102,7 @@ class Inventory:
     central_cns: list[str]
     central_loopback: bool = False
     viewers: list[tuple[str, list[str], list[str]]] = field(default_factory=list)  # id, CNs, bridges
+    detect_at: dict[str, str] = field(default_factory=dict)  # bridge -> "central" (default) or "pier"
 
 
 def load_inventory(path: str | Path) -> Inventory:
@@ -86,6 +116,7 @@ def load_inventory(path: str | Path) -> Inventory:
 def parse_inventory(data: dict[str, Any]) -> Inventory:
     bridges: list[str] = []
     pier_cns: dict[str, list[str]] = {}
+    detect_at: dict[str, str] = {}
     for i, b in enumerate(data.get("bridges", [])):
         try:
             bid = validate_id(str(b["id"]), "bridge")
@@ -95,6 +126,10 @@ def parse_inventory(data: dict[str, Any]) -> Inventory:
             raise InventoryError(f"bridges[{i}]: bridge {bid!r} listed twice")
         bridges.append(bid)
         pier_cns[bid] = list(b.get("cert_common_names", [f"bridge-{bid}"]))
+        where = b.get("detect", "central")
+        if where not in DETECT_AT:
+            raise InventoryError(f"bridges[{i}]: detect = {where!r}, expected one of {list(DETECT_AT)}")
+        detect_at[bid] = where
     if not bridges:
         raise InventoryError("the inventory lists no [[bridges]]")
     central = data.get("central", {})
@@ -116,11 +151,67 @@ def parse_inventory(data: dict[str, Any]) -> Inventory:
         list(central.get("cert_common_names", ["bridgecam-central"])),
         bool(central.get("loopback_tcp", False)),
         viewers,
+        detect_at,
     )
 
 
 def _rule(rid: str, flows: list[str], messages: list[str], keys: list[str]) -> dict[str, Any]:
     return {"id": rid, "permission": "allow", "flows": flows, "messages": messages, "key_exprs": keys}
+
+
+def _pier_rules(b: str, role: PierRole) -> list[dict[str, Any]]:
+    """The rules of bridge ``b``'s pier (subject ``pier-<b>``) in ``role``."""
+    base = f"bridgecam/{b}/*"
+    adv = [f"{base}/{s}/@adv/**" for s in role.advanced]
+    live = [f"{base}/@live/**"]
+    own_tokens = [f"{base}/@live/{s}/*" for s in role.services]
+    p = f"pier-{b}"
+    if role.fetch:  # detect central: every central subscription of the bridge goes out (rois, frames, ...)
+        declare_out = [f"bridgecam/{b}/**"]
+    else:  # detect at the pier: only subscriptions to what the pier sends; rois stay on the pier
+        declare_out = [f"{base}/{s}" for s in role.puts]
+    rules = [
+        _rule(f"{p}-put", ["ingress"], ["put", "delete"], [f"{base}/{s}" for s in role.puts]),
+        _rule(f"{p}-receive", ["egress"], ["put"], [f"{base}/{s}" for s in role.receives]),
+        # an advanced publisher answers a cache query with the samples on their own key, not under @adv
+        _rule(f"{p}-replay", ["ingress"], ["reply"], [f"{base}/{s}" for s in role.own_advanced]),
+        _rule(f"{p}-replayed", ["egress"], ["reply"], [f"{base}/{s}" for s in role.advanced if s in role.receives]),
+        # subscriptions: the pier's own in, the central ones for what the pier produces out
+        _rule(f"{p}-declare", ["ingress"], ["declare_subscriber"], [f"bridgecam/{b}/**"]),
+        _rule(f"{p}-declare-out", ["egress"], ["declare_subscriber"], declare_out),
+        # central subscribers over every bridge (``bridgecam status``: bridgecam/*/*/health/*, .../events):
+        # the ACL matches a declaration by inclusion, and a pier that never hears of a subscriber drops its
+        # puts at the source; only the wildcard forms of what the pier produces go out, no other bridge's name
+        _rule(
+            f"{p}-declare-any",
+            ["egress"],
+            ["declare_subscriber"],
+            [*(f"bridgecam/*/*/{s}" for s in role.puts), "bridgecam/*/*/health/*"],
+        ),
+        _rule(
+            f"{p}-ask-any",
+            ["egress"],
+            ["declare_subscriber", "query"],
+            [f"bridgecam/*/*/{s}/@adv/**" for s in role.own_advanced],
+        ),
+        # advanced publishers (events, corners) / subscriber (roi_requests): cache queries, replies, heartbeats
+        _rule(
+            f"{p}-adv",
+            ["ingress", "egress"],
+            ["put", "declare_subscriber", "declare_queryable", "query", "reply", *LIVE],
+            adv,
+        ),
+        # liveliness: the pier declares only its own services' tokens, and sees and asks about its bridge's
+        _rule(f"{p}-token", ["ingress"], ["liveliness_token"], own_tokens),
+        _rule(f"{p}-live-ask", ["ingress"], ["liveliness_query", "declare_liveliness_subscriber"], live),
+        _rule(f"{p}-live", ["egress"], list(LIVE), live),
+    ]
+    if role.fetch:  # capture's queryable for more pixels of a held frame: declared and answered by the pier only
+        rules += [
+            _rule(f"{p}-fetch", ["ingress"], ["declare_queryable", "reply"], [f"{base}/roi_fetch"]),
+            _rule(f"{p}-fetch-in", ["egress"], ["query"], [f"{base}/roi_fetch"]),
+        ]
+    return [r for r in rules if r["key_exprs"]]  # a rule without keys (nothing received) is left out
 
 
 def access_control(inv: Inventory, loopback: bool | None = None) -> dict[str, Any]:
@@ -133,40 +224,8 @@ def access_control(inv: Inventory, loopback: bool | None = None) -> dict[str, An
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
     for b in inv.bridges:
-        base = f"bridgecam/{b}/*"
-        adv = [f"{base}/{s}/@adv/**" for s in PIER_ADVANCED]
-        live = [f"{base}/@live/**"]
-        own_tokens = [f"{base}/@live/{s}/*" for s in PIER_SERVICES]
+        rules += (pier_rules := _pier_rules(b, PIER_ROLES[inv.detect_at.get(b, "central")]))
         p = f"pier-{b}"
-        pier_rules = [
-            _rule(f"{p}-put", ["ingress"], ["put", "delete"], [f"{base}/{s}" for s in PIER_PUTS]),
-            _rule(f"{p}-receive", ["egress"], ["put"], [f"{base}/{s}" for s in PIER_RECEIVES]),
-            # an advanced publisher answers a cache query with the samples on their own key, not under @adv
-            _rule(f"{p}-replay", ["ingress"], ["reply"], [f"{base}/{s}" for s in PIER_ADVANCED if s in PIER_PUTS]),
-            _rule(f"{p}-replayed", ["egress"], ["reply"], [f"{base}/{s}" for s in PIER_ADVANCED if s in PIER_RECEIVES]),
-            # subscriptions: the pier's own (roi_requests) in, the central ones for what the pier produces out
-            _rule(f"{p}-declare", ["ingress", "egress"], ["declare_subscriber"], [f"bridgecam/{b}/**"]),
-            # central subscribers over every bridge (``bridgecam status``: bridgecam/*/*/health/*, .../events):
-            # the ACL matches a declaration by inclusion, and a pier that never hears of a subscriber drops its
-            # puts at the source; only the wildcard forms of what the pier produces go out, no other bridge's name
-            _rule(f"{p}-declare-any", ["egress"], ["declare_subscriber"], ANY_BRIDGE_SUBSCRIPTIONS),
-            _rule(f"{p}-ask-any", ["egress"], ["declare_subscriber", "query"], ANY_BRIDGE_ADVANCED),
-            # advanced publisher (events) / subscriber (roi_requests): cache queries, replies, heartbeats, tokens
-            _rule(
-                f"{p}-adv",
-                ["ingress", "egress"],
-                ["put", "declare_subscriber", "declare_queryable", "query", "reply", *LIVE],
-                adv,
-            ),
-            # liveliness: the pier declares only its own services' tokens, and sees and asks about its bridge's
-            _rule(f"{p}-token", ["ingress"], ["liveliness_token"], own_tokens),
-            _rule(f"{p}-live-ask", ["ingress"], ["liveliness_query", "declare_liveliness_subscriber"], live),
-            _rule(f"{p}-live", ["egress"], list(LIVE), live),
-            # capture's queryable for more pixels of a held frame: declared and answered by the pier only
-            _rule(f"{p}-fetch", ["ingress"], ["declare_queryable", "reply"], [f"{base}/roi_fetch"]),
-            _rule(f"{p}-fetch-in", ["egress"], ["query"], [f"{base}/roi_fetch"]),
-        ]
-        rules += pier_rules
         subjects.append({"id": p, "cert_common_names": inv.pier_cns[b]})
         policies.append({"id": p, "rules": [r["id"] for r in pier_rules], "subjects": [p]})
     everything = [
