@@ -14,7 +14,8 @@ independent tasks (one per corner part, compensation scenario and end-to-end run
    ratio) on the slide-table, outdoor, bridge-model and clear two-reference scenarios; full pose max |error| <=
    0.01 mm on roll, z-motion, out-of-plane and out-of-plane-roll (where the paper's method fails).
 3. End to end (bridgecam.app.evaluate: render -> Tracker -> Compensator, the code path of `bridgecam process`),
-   frames subsampled evenly over each run, frame 0 (the datum) first. Site configs carry only what an installer
+   frames subsampled evenly over each run, frame 0 (the datum) first; ``lens-distortion`` renders through a lens
+   (about 8 px of distortion at the image edge) and its site config carries the full calibration. Site configs carry only what an installer
    knows (sim.scenarios.installer_site_config: approximate positions off by up to +-30 px, seeded; no search
    regions); the tracker acquires the plates and guesses every corner itself. Primary method = the site default
    (full_pose, model selection auto) with also_compute paper and none; beside it the floors it does not define:
@@ -80,11 +81,12 @@ OUTDOOR = [f"outdoor-{d}-{L}" for d, L in PAPER_UNCORRECTED_RMSE_MM]
 SLIDE = ["slide-x", "slide-y", "slide-rot-y", "slide-rot-x"]
 BRIDGE = ["bridge-model"]
 CLEAR = ["clear-two-ref"]  # issue 8's clear outdoor two-reference site
+LENS = ["lens-distortion"]  # outdoor-50-40 through a lens with distortion, the full calibration in the site config
 BEYOND = ["roll", "z-motion", "out-of-plane", "out-of-plane-roll"]  # outside the paper's model
 OUT_OF_PLANE = ["out-of-plane", "out-of-plane-roll"]
 COMP_RATIO_ROWS = SLIDE + OUTDOOR + BRIDGE + CLEAR
 COMP_ABS_ROWS = BEYOND
-E2E_ROWS = SLIDE + OUTDOOR + BRIDGE + CLEAR + BEYOND
+E2E_ROWS = SLIDE + OUTDOOR + BRIDGE + CLEAR + LENS + BEYOND
 METHODS = ("full_pose", "paper")  # compensated methods; "none" gives the uncorrected error
 PRIMARY = "full_pose"
 
@@ -560,7 +562,8 @@ def report_e2e(runs: dict[str, Any], checks: list[Check]) -> list[str]:
         "the paper's method on the exact corners (truth projection, no detector noise). cov = share of frames "
         "with a finite value, %."
     )
-    for g, names in (("outdoor", OUTDOOR), ("slide", SLIDE), ("bridge", BRIDGE), ("clear", CLEAR), ("beyond", BEYOND)):
+    groups = (("outdoor", OUTDOOR), ("slide", SLIDE), ("bridge", BRIDGE), ("clear", CLEAR), ("lens", LENS))
+    for g, names in (*groups, ("beyond", BEYOND)):
         note = _frames_note(runs, names)
         if note:
             lines.append(f"Frames, {g}: {note}.")

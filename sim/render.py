@@ -697,6 +697,52 @@ def render(
     return np.clip(np.rint(img), 0, 255).astype(np.uint8)
 
 
+# ---------------------------------------------------------------------------------------------- points
+def render_points(
+    points_xy: F64,
+    boards: Sequence[BoardSpec],
+    background_dn: float = 120.0,
+    *,
+    jitter_xy_px: Sequence[Sequence[float]] | None = None,
+) -> F64:
+    """The blurred irradiance of the boards at arbitrary points ``(N, 2)`` (px of the boards' image), noise-free.
+
+    A point-aperture sensor samples exactly this at its pixel centres; with lens distortion
+    (:meth:`bridgecam.sim.scene.Scene.render_regions`) the points are the pixel centres mapped into the
+    undistorted image. Boards are painted in order, as :func:`render` paints them.
+    """
+    P = np.ascontiguousarray(np.asarray(points_xy, dtype=np.float64).reshape(-1, 2))
+    if jitter_xy_px is not None and len(jitter_xy_px) != len(boards):
+        raise RenderError("jitter_xy_px needs one (dx, dy) per board")
+    img = np.full(len(P), float(background_dn))
+    for k, board in enumerate(boards):
+        b = board
+        if jitter_xy_px is not None:
+            dx, dy = jitter_xy_px[k]
+            if dx != 0.0 or dy != 0.0:
+                b = board.shifted(float(dx), float(dy))
+        sig = float(b.blur_sigma_px)
+        if not (sig >= MIN_BLUR_SIGMA_PX and math.isfinite(sig)):
+            raise RenderError(f"blur_sigma_px must be finite and >= {MIN_BLUR_SIGMA_PX} (got {sig})")
+        plate = b._plate_px
+        reach = CUT_SIGMA * sig + 1.0
+        near = (
+            (P[:, 0] >= plate[:, 0].min() - reach)
+            & (P[:, 0] <= plate[:, 0].max() + reach)
+            & (P[:, 1] >= plate[:, 1].min() - reach)
+            & (P[:, 1] <= plate[:, 1].max() + reach)
+        )
+        if not near.any():
+            continue
+        Q = np.ascontiguousarray(P[near])
+        cov = blurred_polygon(Q, plate, sig)
+        val = img[near] * (1.0 - cov) + b.black_dn * cov
+        for poly in b._whites_px:
+            val += (b.white_dn - b.black_dn) * blurred_polygon(Q, poly, sig)
+        img[near] = val
+    return img
+
+
 # ---------------------------------------------------------------------------------------------- warm-up
 def warm_up() -> F64:
     """Compile (or load from numba's cache) the rendering kernels on one small board; returns its float image."""

@@ -13,6 +13,7 @@ otherwise.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from collections.abc import Callable, Sequence
@@ -21,6 +22,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from bridgecam.schemas.camera import CameraModel
 from bridgecam.schemas.site import SiteConfig, parse_site
 from bridgecam.sim.motion import (
     CameraMotionSeries,
@@ -530,6 +532,22 @@ def three_span(
     )
 
 
+LENS_DISTORTION = (-3.0, 40.0, 2e-4, -1e-4)
+"""k1, k2, p1, p2 of :func:`lens_distortion`: about 0.8 % barrel at the image corners (some 8 px), a little
+decentring; the size of a real telephoto lens' distortion."""
+
+
+def lens_distortion(*, n_frames: int = 1800, **kw: Any) -> Scene:
+    """outdoor-50-40 through a lens with distortion (:data:`LENS_DISTORTION`), rendered exactly with a
+    point-aperture sensor; its site config carries the full calibration (K and 14 coefficients), so the
+    calibrated path runs end to end."""
+    base = outdoor(50, 40, n_frames=n_frames, **{"pixel_aperture": "point", "name": "lens-distortion", **kw})
+    dist = base.camera.dist.copy()
+    dist[:4] = LENS_DISTORTION
+    cam = CameraModel(K=base.camera.K.copy(), dist=dist, width_px=base.camera.width_px, height_px=base.camera.height_px)
+    return dataclasses.replace(base, camera=cam, description=lens_distortion.__doc__ or "")
+
+
 def clear_two_ref(
     *,
     n_frames: int = 900,
@@ -675,6 +693,7 @@ SCENARIOS: dict[str, Callable[..., Scene]] = {
     "three-refs": three_refs,
     "two-span": two_span,
     "three-span": three_span,
+    "lens-distortion": lens_distortion,
     "conventional": conventional,
     "clear-two-ref": clear_two_ref,
     "out-of-plane-roll": out_of_plane_roll,
@@ -784,6 +803,12 @@ def scene_site_config(
             "tilt_deg": spec.tilt_deg,
             "tilt_direction": spec.tilt_direction,
             "fps": scene.fps,
+            # a lens with distortion: the full calibration (as cv2.calibrateCamera with CALIB_TILTED_MODEL gives it)
+            **(
+                {"calibration": {"camera_matrix": scene.camera.K.tolist(), "dist_coeffs": scene.camera.dist.tolist()}}
+                if scene.camera.has_lens_distortion
+                else {}
+            ),
         },
         "targets": targets,
         "units": [{"id": u.id, "references": list(u.references), "measuring": list(u.measuring)} for u in scene.units],

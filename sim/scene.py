@@ -25,7 +25,7 @@ from scipy.special import ndtr
 
 from bridgecam.schemas.camera import CameraModel, tilt_matrix
 from bridgecam.sim.motion import CameraMotionSeries, HazeModel
-from bridgecam.sim.render import BoardSpec, render
+from bridgecam.sim.render import BoardSpec, render, render_points
 
 F64 = NDArray[np.float64]
 
@@ -180,12 +180,19 @@ class Scene:
     """How a pixel samples the PSF-blurred irradiance: ``"area"`` integrates it over the pixel (100 % fill
     factor, the default); ``"point"`` samples it at the pixel centre, the exact image of a sensor with small
     apertures (the optics' Gaussian PSF is then the whole PSF). Both are exact; ``"point"`` renders several
-    times faster (one evaluation per pixel instead of a Gauss-Legendre grid)."""
+    times faster (one evaluation per pixel instead of a Gauss-Legendre grid). A camera with lens distortion
+    (``camera.dist[:12]``) needs ``"point"``: each pixel centre is mapped into the undistorted image (the
+    camera without its lens terms, :meth:`ideal_camera`), where the boards are exact projective polygons, and
+    the blurred irradiance is sampled there; the truth is the distorted projection, so the image and the truth
+    agree to the PSF's own shape (a Gaussian in the undistorted image, stretched by the lens' local scale)."""
     _haze_cache: F64 | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
-        if self.camera.has_lens_distortion:
-            raise SceneError("the renderer needs a camera without lens distortion (planes must map projectively)")
+        if self.camera.has_lens_distortion and self.pixel_aperture != "point":
+            raise SceneError(
+                "a camera with lens distortion renders with pixel_aperture='point' only (the pixel centres are "
+                "mapped into the undistorted image; an area integral over a curved pixel would not be exact)"
+            )
         if len(self.camera_motion) != self.n_frames:
             raise SceneError(f"camera_motion has {len(self.camera_motion)} frames, scene has {self.n_frames}")
         ids = [t.id for t in self.targets]
@@ -329,6 +336,24 @@ class Scene:
             )
         return out
 
+    def ideal_camera(self) -> CameraModel:
+        """The camera without its lens-distortion terms (the sensor tilt kept): the image the boards are drawn in."""
+        dist = self.camera.dist.copy()
+        dist[:12] = 0.0
+        return CameraModel(
+            K=self.camera.K.copy(), dist=dist, width_px=self.camera.width_px, height_px=self.camera.height_px
+        )
+
+    def _image_to_ideal(self, px: F64) -> F64:
+        """Image pixels ``(N, 2)`` (with the lens' distortion) to the undistorted image of :meth:`ideal_camera`."""
+        n = self.camera.normalize(px)
+        return self.ideal_camera().project(np.column_stack([n, np.ones(len(n))]))
+
+    def _ideal_to_image(self, px: F64) -> F64:
+        """Inverse of :meth:`_image_to_ideal`."""
+        n = self.ideal_camera().normalize(px)
+        return self.camera.project(np.column_stack([n, np.ones(len(n))]))
+
     def board_order(self) -> list[int]:
         """Target indices far to near (the painting order of :meth:`boards`)."""
         return sorted(range(len(self.targets)), key=lambda k: -float(self.targets[k].center_world_m[2]))
@@ -366,6 +391,11 @@ class Scene:
             dx, dy = jitter[k] if jitter is not None else (0.0, 0.0)
             poly = b.plate_polygon_px() + np.array([dx, dy])
             m = 7.0 * b.blur_sigma_px + 2.0
+            if self.camera.has_lens_distortion:  # the plate's outline in the distorted image, edges sampled densely
+                edge = np.linspace(0.0, 1.0, 17)[:-1, None]
+                dense = np.concatenate([a + edge * (c - a) for a, c in zip(poly, np.roll(poly, -1, axis=0))])
+                poly = self._ideal_to_image(dense)
+                m += 2.0
             footprints.append(
                 (
                     int(math.floor(poly[:, 0].min() - m)),
@@ -374,6 +404,8 @@ class Scene:
                     int(math.ceil(poly[:, 1].max() + m)) + 1,
                 )
             )
+        if self.camera.has_lens_distortion:
+            return [self._render_box_distorted(box, boards, footprints, jitter, rng) for box in boxes]
         return [self._render_box(box, boards, footprints, jitter, rng) for box in boxes]
 
     def _render_box(
@@ -411,6 +443,39 @@ class Scene:
                 jitter_xy_px=jitter,
                 n_gl=1 if self.pixel_aperture == "point" else None,
             )
+            out[by0 - y0 : by1 - y0, bx0 - x0 : bx1 - x0] = sub
+        return out
+
+    def _background(self, h: int, w: int, rng: np.random.Generator) -> NDArray[np.uint8]:
+        bg = float(self.background_dn)
+        std_bg = math.sqrt(self.read_noise_dn**2 + self.shot_noise_gain * max(bg, 0.0))
+        if std_bg > 0:
+            return _quantised_gaussian_lut(bg, std_bg)[rng.integers(0, 65536, size=(h, w), dtype=np.uint16)]
+        return np.full((h, w), int(np.clip(round(bg), 0, 255)), dtype=np.uint8)
+
+    def _render_box_distorted(
+        self,
+        box: tuple[int, ...],
+        boards: list[BoardSpec],
+        footprints: list[tuple[int, int, int, int]],
+        jitter: list[tuple[float, float]] | None,
+        rng: np.random.Generator,
+    ) -> NDArray[np.uint8]:
+        """:meth:`_render_box` through the lens: the footprint's pixel centres sampled in the undistorted image."""
+        x0, y0, w, h = box
+        out = self._background(h, w, rng)
+        for fx0, fy0, fx1, fy1 in footprints:
+            bx0, by0 = max(x0, fx0), max(y0, fy0)
+            bx1, by1 = min(x0 + w, fx1), min(y0 + h, fy1)
+            if bx0 >= bx1 or by0 >= by1:
+                continue
+            ys, xs = np.mgrid[by0:by1, bx0:bx1]
+            centres = np.column_stack([xs.ravel(), ys.ravel()]).astype(np.float64)
+            img = render_points(self._image_to_ideal(centres), boards, self.background_dn, jitter_xy_px=jitter)
+            var = self.read_noise_dn**2 + self.shot_noise_gain * np.maximum(img, 0.0)
+            if np.any(var > 0):
+                img = img + rng.standard_normal(img.shape) * np.sqrt(var)
+            sub = np.clip(np.rint(img), 0, 255).astype(np.uint8).reshape(by1 - by0, bx1 - bx0)
             out[by0 - y0 : by1 - y0, bx0 - x0 : bx1 - x0] = sub
         return out
 
