@@ -445,14 +445,38 @@ def _d_conditions():
     return c
 
 
-def _h264_writer(path: str, size_wh: tuple[int, int]):
-    """An OpenCV H.264 VideoWriter, or None when this OpenCV build has no H.264 encoder."""
-    for fourcc in ("avc1", "H264", "X264"):
-        w = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*fourcc), 30.0, size_wh, False)
-        if w.isOpened():
-            return w
-        w.release()
-    return None
+H264_CRF = 23
+"""x264's default constant rate factor ("typical bitrate": what a camera or recorder left at its defaults gives)."""
+
+
+def h264_round_trip(frames: list[np.ndarray], crf: int = H264_CRF, fps: float = 30.0) -> tuple[list[np.ndarray], float]:
+    """Encode 8-bit grey ``frames`` as one H.264 clip (libx264 through PyAV, yuv420p, ``crf``, preset medium: inter
+    frames predicted from the ones before, as a camera's stream is) and decode it. Returns the decoded frames and
+    the stream's bits per pixel. OpenCV's pip wheels ship no H.264 encoder; PyAV's wheels carry FFmpeg with x264
+    (``av`` in bench/requirements.txt)."""
+    import io
+
+    import av
+
+    h, w = frames[0].shape
+    buf = io.BytesIO()
+    with av.open(buf, "w", format="mp4") as out:
+        st = out.add_stream("libx264", rate=int(fps))
+        st.width, st.height, st.pix_fmt = w, h, "yuv420p"
+        st.options = {"crf": str(crf), "preset": "medium"}
+        for f in frames:
+            vf = av.VideoFrame.from_ndarray(np.ascontiguousarray(f, dtype=np.uint8), format="gray")
+            for pkt in st.encode(vf.reformat(format="yuv420p")):
+                out.mux(pkt)
+        for pkt in st.encode():
+            out.mux(pkt)
+    size_bits = 8 * buf.getbuffer().nbytes
+    buf.seek(0)
+    with av.open(buf) as inp:
+        decoded = [fr.to_ndarray(format="gray") for fr in inp.decode(video=0)]
+    if len(decoded) != len(frames):
+        raise RuntimeError(f"H.264 round trip gave {len(decoded)} frames for {len(frames)}")
+    return decoded, size_bits / (w * h * len(frames))
 
 
 def _d_board(centre, angle_deg, skew_deg=0.0, white=220.0, black=30.0, blur=1.0):
@@ -526,17 +550,8 @@ def part_d(rng, n_boards, n_frames):
     h264_note = None
     for name, optics, sensor, bkw, origin, post in _d_conditions():
         errs, crbs, crbs_n, sys_errs, n_total, n_ok = [], [], [], [], 0, 0
+        bpp: list[float] = []
         t0 = time.perf_counter()
-        writer = None
-        tmp = None
-        if post == "h264":
-            tmp = tempfile.TemporaryDirectory()
-            writer = _h264_writer(str(Path(tmp.name) / "v.mp4"), (D_SHAPE[1], D_SHAPE[0]))
-            if writer is None:
-                h264_note = "this OpenCV build has no H.264 encoder (VideoWriter avc1/H264/X264 do not open)"
-                rows.append({"condition": name, "skipped": h264_note, "limit": False})
-                tmp.cleanup()
-                continue
         for _ in range(n_boards):
             centre = np.array(origin) + (100.0, 65.0) + rng.uniform(-0.5, 0.5, 2)
             angle = rng.uniform(-3.0, 3.0)
@@ -553,11 +568,16 @@ def part_d(rng, n_boards, n_frames):
             o_px = (int(origin[0]), int(origin[1]))
             f0 = fit_xcorners(clean, truth, R, origin_xy_px=o_px, full_scale=sensor.full_scale)
             sys_errs.append(f0.xy_px - truth)
-            for _ in range(n_frames):
-                img = sensor.expose(irr, rng)
-                if post == "jpeg90":
-                    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 90])
-                    img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+            images = [sensor.expose(irr, rng) for _ in range(n_frames)]
+            if post == "jpeg90":
+                images = [
+                    cv2.imdecode(cv2.imencode(".jpg", im, [cv2.IMWRITE_JPEG_QUALITY, 90])[1], -1) for im in images
+                ]
+            elif post == "h264":
+                images, b = h264_round_trip(images)
+                bpp.append(b)
+                h264_note = f"libx264 crf {H264_CRF} preset medium, yuv420p, {n_frames}-frame clips"
+            for img in images:
                 guess = truth + rng.uniform(-1.0, 1.0, truth.shape)
                 fit = fit_xcorners(img, guess, R, origin_xy_px=(int(origin[0]), int(origin[1])), noise_model="auto")
                 n_total += 2
@@ -587,6 +607,7 @@ def part_d(rng, n_boards, n_frames):
                 "limit": limit,
                 "pass": bool(rms / crb_n <= RMS_OVER_CRB_LIMIT and sys_max <= BIAS_LIMIT_PX) if limit else None,
                 "seconds": time.perf_counter() - t0,
+                **({"h264_bits_per_pixel": float(np.mean(bpp))} if bpp else {}),
             }
         )
     return {"R": R, "rows": rows, "n_boards": n_boards, "n_frames": n_frames, "h264": h264_note}
@@ -619,6 +640,9 @@ def format_part_d(d: dict) -> str:
         "    noise-free image (scaled and clipped, not rounded): the model-mismatch bias, limit 0.002 px. bias x/y",
         "    (se) = mean error of the noisy corners and its standard error. JPEG/H.264: CRB of the uncompressed frame.",
     ]
+    h264 = [r for r in d["rows"] if "h264_bits_per_pixel" in r]
+    if h264:
+        lines.append(f"    H.264: {d['h264']}, {h264[0]['h264_bits_per_pixel']:.3f} bits per pixel.")
     return "\n".join(lines)
 
 
