@@ -11,6 +11,13 @@ bench/results/throughput.json. The machine is shared (2 cores, other sessions ru
 pessimistic.
 
     .venv/bin/python bench/throughput.py [--frames 400] [--scenario two-span] [--rates 90 180]
+    .venv/bin/python bench/throughput.py --full --frames 200 --rates 90     # full frames over shared memory
+
+``--full`` sends whole 4096x2160 frames (``frames`` stream) instead of regions: on one host zenoh passes them
+through shared memory (the services' implicit SHM for messages of 512 KiB and more, the router's too). The
+copies of one frame's pixels on that path, from the code: capture's Arrow IPC writer (1) and ``to_pybytes`` (2),
+zenoh-python's payload (3), the implicit SHM buffer (4), detect's ``payload.to_bytes()`` out of it (5); decoding
+is zero-copy (views into the received bytes).
 """
 
 from __future__ import annotations
@@ -25,6 +32,7 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +50,28 @@ from bridgecam.schemas.keys import Keys
 from bridgecam.sim.scenarios import get_scenario, scene_site_config
 
 RESULTS = Path(__file__).parent / "results" / "throughput.json"
+
+
+FULL_FRAME_COPIES = 5
+"""Copies of a frame's pixels from capture's image to detect's decoded view (module docstring)."""
+
+
+def prerender_full(scenario: str, n: int) -> tuple[object, list[tuple[int, int, np.ndarray]], Path]:
+    """Whole frames as capture renders them in full mode: (seq, t_capture_ns, image)."""
+    scene = get_scenario(scenario)
+    site = scene_site_config(scene, bridge="bench", method="full_pose")
+    data = site.model_dump(mode="json", exclude_none=True)
+    data["compensation"]["also_compute"] = ["paper"]
+    from bridgecam.schemas.site import parse_site
+
+    site = parse_site(data)
+    prod = Producer(site, n_frames=n, roi=False)
+    frames = []
+    while (cap := prod.next(None)) is not None:
+        frames.append((cap.seq, cap.t_capture_ns, cap.image))
+    path = Path("/tmp") / f"bridgecam-bench-{os.getpid()}.toml"
+    path.write_text(site.to_toml())
+    return site, frames, path
 
 
 def prerender(scenario: str, n: int) -> tuple[object, list[messages.RoiFrame], Path]:
@@ -146,12 +176,18 @@ def run_once(site, frames, site_path: Path, paced_fps: float | None) -> dict[str
             svc.subscribe("displacements", on_disp)
             for stream in ("corners", "motion", "roi_requests"):
                 svc.subscribe(stream, counter(stream))
-            pub = svc.publisher("rois")
-            batches = [
-                messages.roi_batch(f.crops, f.seq, f.t_capture_ns, "bench", f.frame_width, f.frame_height)
-                for f in frames
-            ]
-            payloads = [encode(b) for b in batches]
+            full = not isinstance(frames[0], messages.RoiFrame)
+            stream = "frames" if full else "rois"
+            pub = svc.publisher(stream)
+            if full:
+                batches = [messages.frame_batch(img, seq, t, "bench") for seq, t, img in frames]
+                frames = [_Seq(seq) for seq, _, _ in frames]
+            else:
+                batches = [
+                    messages.roi_batch(f.crops, f.seq, f.t_capture_ns, "bench", f.frame_width, f.frame_height)
+                    for f in frames
+                ]
+            sizes = [len(encode(b)) for b in batches]  # the payload of each message, as put on the wire
             cpu0: dict[str, float] = {}
             t_start = [0.0]
             state = {"i": 0, "t_next": 0.0}
@@ -176,7 +212,7 @@ def run_once(site, frames, site_path: Path, paced_fps: float | None) -> dict[str
                     with lock:
                         sent_ns[frames[i].seq] = time.time_ns()
                     pub.put(batches[i])
-                    wire["rois"] = wire.get("rois", 0) + len(payloads[i])
+                    wire[stream] = wire.get(stream, 0) + sizes[i]
                     state["i"] += 1
                     return True
                 with lock:
@@ -224,8 +260,15 @@ def run_once(site, frames, site_path: Path, paced_fps: float | None) -> dict[str
         "cpu_ms_per_frame": {k: (cpu1[k] - cpu0.get(k, cpu1[k])) * 1e3 / n for k in pids},
         "wire_bytes_per_frame": {k: v / n for k, v in sorted(wire.items())},
         "rss_mib": {k: [r[k] for r in rss] for k in pids},
-        "roi_bytes_per_frame": float(np.mean([sum(c.pixels.nbytes for c in f.crops) for f in frames])),
+        "roi_bytes_per_frame": float(np.mean(sizes)),
+        "mode": "full frames (shared memory)" if full else "regions of interest",
+        **({"copies_per_frame": FULL_FRAME_COPIES} if full else {}),
     }
+
+
+@dataclass(frozen=True)
+class _Seq:
+    seq: int
 
 
 def _cpu_s(pid: int) -> float:
@@ -265,15 +308,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=400)
     ap.add_argument("--scenario", default="two-span")
     ap.add_argument("--rates", type=float, nargs="*", default=[90.0, 180.0], help="paced runs (frames/s)")
+    ap.add_argument("--full", action="store_true", help="whole frames over shared memory instead of regions")
     ns = ap.parse_args(argv)
-    site, frames, path = prerender(ns.scenario, ns.frames)
+    site, frames, path = (prerender_full if ns.full else prerender)(ns.scenario, ns.frames)
     rows = {"as fast as accepted": run_once(site, frames, path, None)}
     for fps in ns.rates:
         rows[f"paced at {fps:g} fps"] = run_once(site, frames, path, fps)
     print(
         f"\nStreaming pipeline: router + detect + compensate + store processes on TCP loopback, {ns.scenario}, "
-        f"{len(site.targets)} targets ({2 * len(site.targets)} corners), ROI frames of "
-        f"{rows['as fast as accepted']['roi_bytes_per_frame'] / 1024:.0f} KiB, methods full_pose + paper, 2 cores"
+        f"{len(site.targets)} targets ({2 * len(site.targets)} corners), "
+        + (f"full frames over shared memory ({FULL_FRAME_COPIES} copies each) of " if ns.full else "ROI frames of ")
+        + f"{rows['as fast as accepted']['roi_bytes_per_frame'] / 1024:.0f} KiB, methods full_pose + paper, 2 cores"
     )
     print(
         f"{'run':24} {'sent':>6} {'received':>9} {'committed':>9} {'frames/s':>9} {'p50 ms':>8} {'p99 ms':>8}"
@@ -298,7 +343,8 @@ def main(argv: list[str] | None = None) -> int:
                 parts.append(f"{k} {series[0]:.0f}/{max(series):.0f}/{series[-1]:.0f}")
         print(f"{name:24} " + ", ".join(parts))
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps({"scenario": ns.scenario, "frames": ns.frames, "runs": rows}, indent=1))
+    out = RESULTS.with_name("throughput_full.json") if ns.full else RESULTS
+    out.write_text(json.dumps({"scenario": ns.scenario, "frames": ns.frames, "full": ns.full, "runs": rows}, indent=1))
     path.unlink(missing_ok=True)
     return 0
 
