@@ -37,6 +37,7 @@ PROVIDER: dict[str, str] = {
     "demo": "app",
     "run": "app",
     "process": "app",
+    "reprocess": "app",
     "report": "app",
 }
 
