@@ -350,6 +350,7 @@ class LinkCutResult:
     link_bytes_up: int | None = None  # pier -> central through the link's proxy (TLS records included)
     link_bytes_down: int | None = None
     fps: float | None = None
+    rss_series_mb: dict[str, list[tuple[float, float]]] | None = None  # every RSS_SERIES_S: (s, current RSS MB)
 
     @property
     def link_bytes_per_target_frame(self) -> float | None:
@@ -376,14 +377,19 @@ def _link_site(work: Path, fps: float, bridge: str = "cut") -> Path:
     return path
 
 
-def _peak_rss_mb(pid: int) -> float | None:
+def _peak_rss_mb(pid: int, field: str = "VmHWM") -> float | None:
+    """A process's peak resident memory (``VmHWM``), or its current one (``field="VmRSS"``), MB."""
     try:
         for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
+            if line.startswith(f"{field}:"):
                 return int(line.split()[1]) / 1024.0
     except OSError:
         return None
     return None
+
+
+RSS_SERIES_S = 10.0
+"""How often each process's current RSS is sampled into :attr:`LinkCutResult.rss_series_mb`, s."""
 
 
 PIPELINE_FAULTS = (
@@ -556,11 +562,20 @@ def run_pipeline(
 
         stop_rss = threading.Event()
 
+        series: dict[str, list[tuple[float, float]]] = {}  # name -> (s since start, current RSS MB)
+        t_watch = time.monotonic()
+
         def watch_rss() -> None:
+            next_sample = 0.0
             while not stop_rss.wait(0.5):
+                now = time.monotonic() - t_watch
                 for name, p in list(procs.items()):
                     if p.poll() is None and (v := _peak_rss_mb(p.pid)) is not None:
                         peak[name] = max(peak.get(name, 0.0), v)
+                    if now >= next_sample and p.poll() is None and (r := _peak_rss_mb(p.pid, "VmRSS")) is not None:
+                        series.setdefault(name, []).append((round(now, 1), round(r, 1)))
+                if now >= next_sample:
+                    next_sample += RSS_SERIES_S
 
         threading.Thread(target=watch_rss, daemon=True).start()
         got: dict[int, float] = {}  # displacement seq -> first arrival (monotonic), seen centrally
@@ -692,6 +707,7 @@ def run_pipeline(
             link_bytes_up=proxy.bytes["up"],
             link_bytes_down=proxy.bytes["down"],
             fps=fps,
+            rss_series_mb=series,
         )
 
 
@@ -750,6 +766,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--blackhole", action="store_true", help="link-cut: discard traffic instead of closing the link")
     p.add_argument("--tail-s", type=float, default=None, help="link-cut: capture's --spool-tail-s")
     p.add_argument("--wan", action="store_true", help="pipeline: no shared memory between the routers (two hosts)")
+    p.add_argument("--before-s", type=float, default=8.0, help="pipeline: streaming before the fault")
+    p.add_argument("--after-s", type=float, default=8.0, help="pipeline: streaming after the fault")
     p.add_argument(
         "--detect-at",
         choices=["central", "pier"],
@@ -780,7 +798,7 @@ def main(argv: list[str] | None = None) -> int:
             keep = Path(a.keep) / f if a.keep else None
             r: FaultResult | LinkCutResult = run_pipeline(
                 f, fault_s, secure=a.secure, spool=not a.no_spool, blackhole=a.blackhole, tail_s=a.tail_s,
-                work_dir=keep, detect_at=a.detect_at, wan=a.wan,
+                work_dir=keep, detect_at=a.detect_at, wan=a.wan, before_s=a.before_s, after_s=a.after_s,
             )  # fmt: skip
         else:
             r = run_fault(f, a.seconds, a.rate_hz, a.down_s)
@@ -790,7 +808,13 @@ def main(argv: list[str] | None = None) -> int:
         more = ""
         if isinstance(r, LinkCutResult):
             rss = " ".join(f"{k}={v:.0f}" for k, v in r.peak_rss_mb.items())
+            flat = " ".join(
+                f"{k}={v[0][1]:.0f}->{max(x for _, x in v):.0f}->{v[-1][1]:.0f}"
+                for k, v in (r.rss_series_mb or {}).items()
+                if v
+            )
             more = (
+                f"  rss-MB first->max->last {flat}"
                 f"  dropped(counted) {r.frames_dropped}  spooled {r.spooled}  resent-dup {r.resent_dup}"
                 f"  spool-events {r.spool_events}  spool-peak-MB {r.spool_peak_mb}  live-during {r.live_during}"
                 f"  measured {r.measured}"
