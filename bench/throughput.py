@@ -47,6 +47,7 @@ from bridgecam.detect.tracker import Tracker
 from bridgecam.schemas import messages
 from bridgecam.schemas.codec import encode
 from bridgecam.schemas.keys import Keys
+from bridgecam.schemas.site import SiteConfig, parse_site
 from bridgecam.sim.scenarios import get_scenario, scene_site_config
 
 RESULTS = Path(__file__).parent / "results" / "throughput.json"
@@ -56,33 +57,30 @@ FULL_FRAME_COPIES = 5
 """Copies of a frame's pixels from capture's image to detect's decoded view (module docstring)."""
 
 
-def prerender_full(scenario: str, n: int) -> tuple[object, list[tuple[int, int, np.ndarray]], Path]:
-    """Whole frames as capture renders them in full mode: (seq, t_capture_ns, image)."""
-    scene = get_scenario(scenario)
-    site = scene_site_config(scene, bridge="bench", method="full_pose")
+def _bench_site(scenario: str) -> tuple[SiteConfig, Path]:
+    """The scenario's site config (bridge ``bench``, full pose with the paper's method beside), written to a file."""
+    site = scene_site_config(get_scenario(scenario), bridge="bench", method="full_pose")
     data = site.model_dump(mode="json", exclude_none=True)
     data["compensation"]["also_compute"] = ["paper"]
-    from bridgecam.schemas.site import parse_site
-
     site = parse_site(data)
+    path = Path("/tmp") / f"bridgecam-bench-{os.getpid()}.toml"
+    path.write_text(site.to_toml())
+    return site, path
+
+
+def prerender_full(scenario: str, n: int) -> tuple[SiteConfig, list[tuple[int, int, np.ndarray]], Path]:
+    """Whole frames as capture renders them in full mode: (seq, t_capture_ns, image)."""
+    site, path = _bench_site(scenario)
     prod = Producer(site, n_frames=n, roi=False)
     frames = []
     while (cap := prod.next(None)) is not None:
         frames.append((cap.seq, cap.t_capture_ns, cap.image))
-    path = Path("/tmp") / f"bridgecam-bench-{os.getpid()}.toml"
-    path.write_text(site.to_toml())
     return site, frames, path
 
 
-def prerender(scenario: str, n: int) -> tuple[object, list[messages.RoiFrame], Path]:
+def prerender(scenario: str, n: int) -> tuple[SiteConfig, list[messages.RoiFrame], Path]:
     """ROI frames exactly as capture would send them (regions from a tracker run over the same frames)."""
-    scene = get_scenario(scenario)
-    site = scene_site_config(scene, bridge="bench", method="full_pose")
-    data = site.model_dump(mode="json", exclude_none=True)
-    data["compensation"]["also_compute"] = ["paper"]
-    from bridgecam.schemas.site import parse_site
-
-    site = parse_site(data)
+    site, path = _bench_site(scenario)
     prod = Producer(site, n_frames=n, roi=True)
     tracker = Tracker(site)
     frames = []
@@ -99,8 +97,6 @@ def prerender(scenario: str, n: int) -> tuple[object, list[messages.RoiFrame], P
             cap.t_capture_ns,
         )
         regions = [r[1:] for r in tracker.rois()]
-    path = Path("/tmp") / f"bridgecam-bench-{os.getpid()}.toml"
-    path.write_text(site.to_toml())
     return site, frames, path
 
 

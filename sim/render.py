@@ -609,6 +609,15 @@ def polygon_coverage(
 
 
 # ---------------------------------------------------------------------------------------------- image
+def _jittered(board: BoardSpec, jitter_xy_px: Sequence[Sequence[float]] | None, k: int) -> BoardSpec:
+    """Board ``k`` shifted by its haze jitter, if any."""
+    if jitter_xy_px is not None:
+        dx, dy = jitter_xy_px[k]
+        if dx != 0.0 or dy != 0.0:
+            return board.shifted(float(dx), float(dy))
+    return board
+
+
 def render(
     shape_hw: tuple[int, int],
     boards: Sequence[BoardSpec],
@@ -659,11 +668,7 @@ def render(
     origin = (float(origin_xy_px[0]), float(origin_xy_px[1]))
     img = np.full((H, W), float(background_dn))
     for k, board in enumerate(boards):
-        b = board
-        if jitter_xy_px is not None:
-            dx, dy = jitter_xy_px[k]
-            if dx != 0.0 or dy != 0.0:
-                b = board.shifted(float(dx), float(dy))
+        b = _jittered(board, jitter_xy_px, k)
         sig = float(b.blur_sigma_px)
         plate_px = b._plate_px
         reach = CUT_SIGMA * sig + 1.0  # the blurred footprint's reach beyond the plate
@@ -716,11 +721,7 @@ def render_points(
         raise RenderError("jitter_xy_px needs one (dx, dy) per board")
     img = np.full(len(P), float(background_dn))
     for k, board in enumerate(boards):
-        b = board
-        if jitter_xy_px is not None:
-            dx, dy = jitter_xy_px[k]
-            if dx != 0.0 or dy != 0.0:
-                b = board.shifted(float(dx), float(dy))
+        b = _jittered(board, jitter_xy_px, k)
         sig = float(b.blur_sigma_px)
         if not (sig >= MIN_BLUR_SIGMA_PX and math.isfinite(sig)):
             raise RenderError(f"blur_sigma_px must be finite and >= {MIN_BLUR_SIGMA_PX} (got {sig})")

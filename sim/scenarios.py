@@ -462,21 +462,30 @@ def three_refs(*, n_frames: int = 1800, seed: int = 3103, motion_scale: float = 
     return base
 
 
-def two_span(
+def _spans(
+    ids: list[str],
+    depth_range_m: tuple[float, float],
+    layout_kw: dict[str, Any],
     *,
-    n_frames: int = 1800,
-    seed: int = 2207,
-    motion_scale: float = 1.0,
-    haze: bool | HazeModel | None = False,
+    name: str,
+    description: str,
+    n_frames: int,
+    seed: int,
+    motion_scale: float,
+    haze: bool | HazeModel | None,
     **kw: Any,
 ) -> Scene:
-    """Two spans, two units sharing the pier target P2: P1 | A1 A2 | P2 | B1 B2 | P3 at 50 ... 90 m."""
+    """Spans along one line, near to far: ids ``P*`` are the pier references, each span the measuring plates between
+    two of them (one unit per span, a pier shared by its two spans); the camera moves as outdoor-50-40."""
     spec = CameraSpec()
-    depths = list(np.linspace(50.0, 90.0, 7))
-    ids = ["P1", "A1", "A2", "P2", "B1", "B2", "P3"]
-    roles = ["reference", "measuring", "measuring", "reference", "measuring", "measuring", "reference"]
-    layout = _line_layout(7, spec, "right", x_span=(0.44, 0.05), y_span=(0.30, 0.06))
+    depths = list(np.linspace(*depth_range_m, len(ids)))
+    roles = ["reference" if i.startswith("P") else "measuring" for i in ids]
+    layout = _line_layout(len(ids), spec, "right", **layout_kw)
     targets = _targets_from_layout(spec, ids, roles, depths, layout)
+    piers = [k for k, i in enumerate(ids) if i.startswith("P")]
+    units = [
+        UnitSpec(f"S{u + 1}", (ids[a], ids[b]), tuple(ids[a + 1 : b])) for u, (a, b) in enumerate(zip(piers, piers[1:]))
+    ]
     ref = outdoor(50, 40, n_frames=n_frames, seed=seed, motion_scale=motion_scale)
     return Scene(
         camera=spec.model(),
@@ -486,10 +495,33 @@ def two_span(
         camera_motion=ref.camera_motion,
         haze=_haze(haze),
         seed=seed,
-        name="two-span",
+        name=name,
         camera_spec=spec,
-        units=[UnitSpec("S1", ("P1", "P2"), ("A1", "A2")), UnitSpec("S2", ("P2", "P3"), ("B1", "B2"))],
+        units=units,
+        description=description,
+        **kw,
+    )
+
+
+def two_span(
+    *,
+    n_frames: int = 1800,
+    seed: int = 2207,
+    motion_scale: float = 1.0,
+    haze: bool | HazeModel | None = False,
+    **kw: Any,
+) -> Scene:
+    """Two spans, two units sharing the pier target P2: P1 | A1 A2 | P2 | B1 B2 | P3 at 50 ... 90 m."""
+    return _spans(
+        "P1 A1 A2 P2 B1 B2 P3".split(),
+        (50.0, 90.0),
+        dict(x_span=(0.44, 0.05), y_span=(0.30, 0.06)),
+        name="two-span",
         description=two_span.__doc__ or "",
+        n_frames=n_frames,
+        seed=seed,
+        motion_scale=motion_scale,
+        haze=haze,
         **kw,
     )
 
@@ -504,30 +536,16 @@ def three_span(
 ) -> Scene:
     """Ten targets (issue 9's load): three spans, four pier references, two measuring plates per span, at
     40 ... 100 m: P1 | A1 A2 | P2 | B1 B2 | P3 | C1 C2 | P4."""
-    spec = CameraSpec()
-    depths = list(np.linspace(40.0, 100.0, 10))
-    ids = ["P1", "A1", "A2", "P2", "B1", "B2", "P3", "C1", "C2", "P4"]
-    roles = ["reference" if i.startswith("P") else "measuring" for i in ids]
-    layout = _line_layout(10, spec, "right", x_span=(0.45, 0.0), y_span=(0.40, -0.40))
-    targets = _targets_from_layout(spec, ids, roles, depths, layout)
-    ref = outdoor(50, 40, n_frames=n_frames, seed=seed, motion_scale=motion_scale)
-    units = [
-        UnitSpec("S1", ("P1", "P2"), ("A1", "A2")),
-        UnitSpec("S2", ("P2", "P3"), ("B1", "B2")),
-        UnitSpec("S3", ("P3", "P4"), ("C1", "C2")),
-    ]
-    return Scene(
-        camera=spec.model(),
-        fps=ref.fps,
-        n_frames=n_frames,
-        targets=targets,
-        camera_motion=ref.camera_motion,
-        haze=_haze(haze),
-        seed=seed,
+    return _spans(
+        "P1 A1 A2 P2 B1 B2 P3 C1 C2 P4".split(),
+        (40.0, 100.0),
+        dict(x_span=(0.45, 0.0), y_span=(0.40, -0.40)),
         name="three-span",
-        camera_spec=spec,
-        units=units,
         description=three_span.__doc__ or "",
+        n_frames=n_frames,
+        seed=seed,
+        motion_scale=motion_scale,
+        haze=haze,
         **kw,
     )
 

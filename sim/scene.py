@@ -417,13 +417,8 @@ class Scene:
         rng: np.random.Generator,
     ) -> NDArray[np.uint8]:
         x0, y0, w, h = box
-        # background with noise: quantised Gaussian drawn through a 16-bit inverse-CDF lookup table (vectorised)
         bg = float(self.background_dn)
-        std_bg = math.sqrt(self.read_noise_dn**2 + self.shot_noise_gain * max(bg, 0.0))
-        if std_bg > 0:
-            out = _quantised_gaussian_lut(bg, std_bg)[rng.integers(0, 65536, size=(h, w), dtype=np.uint16)]
-        else:
-            out = np.full((h, w), int(np.clip(round(bg), 0, 255)), dtype=np.uint8)
+        out = self._background(h, w, rng)
         # each target's footprint: exact render (noise-free float) then its own noise, pasted over the background
         for fx0, fy0, fx1, fy1 in footprints:
             bx0, by0 = max(x0, fx0), max(y0, fy0)
@@ -447,6 +442,8 @@ class Scene:
         return out
 
     def _background(self, h: int, w: int, rng: np.random.Generator) -> NDArray[np.uint8]:
+        """The noisy background of an ``(h, w)`` box: a quantised Gaussian drawn through a 16-bit inverse-CDF
+        lookup table (vectorised)."""
         bg = float(self.background_dn)
         std_bg = math.sqrt(self.read_noise_dn**2 + self.shot_noise_gain * max(bg, 0.0))
         if std_bg > 0:
