@@ -1,14 +1,16 @@
 """Exactly once across restarts (DESIGN.md rule 16, issue 10): record identity is logical, so the records a
 restarted compensate computes again from its subscription's replayed history are stored once, and nothing the
-restart missed is lost. Real processes: a router, the store and compensate; the test plays detect."""
+restart missed is lost — also what detect's cache no longer holds, which the restarted compensate reads from the
+store's corners (services/compensate/resume.py). Real processes: a router, the store and compensate; the test
+plays detect."""
 
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import duckdb
@@ -25,8 +27,10 @@ from bridgecam.schemas.keys import Keys
 pytest_plugins = ["zenoh_fixtures"]
 pytestmark = pytest.mark.timeout(600)
 
-N_FRAMES = 1500  # more than the 1024-message cache of the corners publisher
-KILL_AT = 1100
+CACHE = 1024  # the corners publisher's cache (qos.py)
+KILL_AT = 1100  # published as fast as possible: compensate is hundreds of frames behind when it is killed
+DOWN = CACHE + 200  # frames published while compensate is down: more than the cache holds
+N_FRAMES = KILL_AT + 1 + DOWN + 300
 METHODS = ("full_pose", "paper")
 
 
@@ -78,10 +82,8 @@ def test_sigkill_of_compensate_past_the_cache_stores_every_record_exactly_once(
                 if seq == KILL_AT:
                     os.kill(comp.pid, signal.SIGKILL)  # a crash while records are in flight
                     comp.wait()
+                if seq == KILL_AT + DOWN:
                     comp = _start("compensate", str(site_path), *conn, *state, logs=logs)
-                if KILL_AT < seq < KILL_AT + 50:
-                    time.sleep(0.005)  # 50 frames published while compensate is down or starting
-                if seq == KILL_AT + 50:
                     assert det.wait_for_service("compensate")  # the restarted one (the old token is gone)
             n_expected = N_FRAMES * 4 * len(METHODS)
             assert wait_until(lambda: len(set(_rows(root, "displacements"))) >= n_expected, 300.0), len(
@@ -100,3 +102,7 @@ def test_sigkill_of_compensate_past_the_cache_stores_every_record_exactly_once(
         f"select kind from read_parquet('{root}/stream=events/**/*.parquet', hive_partitioning=true)"
     ).fetchall()
     assert ev  # compensate's events were stored too
+    # the frames detect's cache no longer held came from the store (the path under test was taken)
+    recovered = [int(x) for x in re.findall(r"resume: (\d+) frame\(s\) of", (logs / "compensate.log").read_text())]
+    assert recovered and recovered[0] >= DOWN - CACHE, recovered
+    assert "resume_gap" not in {k for (k,) in ev}

@@ -28,6 +28,7 @@ from bridgecam.compensate.compensator import Compensator, CompensatorSettings
 from bridgecam.compensate.datum import DatumError
 from bridgecam.compensate.datumstate import SEVERITY as DATUM_SEVERITY
 from bridgecam.compensate.datumstate import DatumState, start_compensator, state_path
+from bridgecam.compensate.resume import ProgressFile, Resume, progress_path, recover, store_fetch
 from bridgecam.schemas import messages
 from bridgecam.schemas.keys import Keys
 
@@ -41,6 +42,7 @@ _SEVERITY = {
     "reference_disagrees": "warning",
     "tilt_mismatch": "warning",
     "haze": "warning",
+    "resume_gap": "warning",
     **DATUM_SEVERITY,
 }
 
@@ -55,7 +57,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--state-dir",
         default="data/compensate",
-        help="folder of the datum state file datum-<bridge>-<camera>.json (default data/compensate)",
+        help="folder of the state files datum-<bridge>-<camera>.json and progress-<bridge>-<camera>.json "
+        "(default data/compensate)",
+    )
+    p.add_argument(
+        "--resume-wait-s",
+        type=float,
+        default=60.0,
+        help="after a restart, how long to ask the store for frames the producer's cache no longer holds (default 60)",
     )
 
 
@@ -126,9 +135,16 @@ def run(args: argparse.Namespace) -> int:
         for kind, subject, text in start_events:
             svc.event(kind, subject, text, severity=_SEVERITY.get(kind, "info"))
 
-        def on_corners(msg: Message) -> None:
-            check_identity(msg.key, msg.batch, msg.stamp.source if msg.stamp else None)  # bridge/camera = the key's
-            obs = messages.observations_from_table(msg.batch)
+        progress = ProgressFile(progress_path(args.state_dir, bridge, camera))
+        last, problem = progress.load()
+        if problem:
+            log.warning("%s", problem)
+            svc.event("resume_gap", camera, problem, severity="warning")
+        resume = Resume(last)
+        counts = {"resumed_from_store": 0, "resume_gaps": 0}
+
+        def handle(batch: Any) -> None:
+            obs = messages.observations_from_table(batch)
             res = comp.process(obs)
             events = res.events + state.after(res.events)  # the file first: an event never gets ahead of it
             if res.displacements:
@@ -142,7 +158,36 @@ def run(args: argparse.Namespace) -> int:
                     continue
                 for a in alarms.update(d):  # alarm transitions with their alarm fields (events v2)
                     svc.publish_event(a.event(seq=res.seq, t_ns=res.t_capture_ns))
+            progress.handled(res.seq, res.t_capture_ns)
 
+        def catch_up(seq: int, t_ns: int) -> None:
+            """The frames between the predecessor's last and this first new one, from the store (resume.py)."""
+            gap = resume.first(seq, t_ns)
+            if gap is None:
+                return
+            log.info(
+                "resume: frames %d..%d are no longer in detect's cache; asking the store", gap.seq_from, gap.seq_to
+            )
+            with zenoh.open(svc.conf) as side:  # not the session the corners arrive on (resume.store_fetch)
+                frames, problem = recover(gap, store_fetch(side, svc.keys.query), args.resume_wait_s)
+            for b in frames:
+                handle(b)
+            counts["resumed_from_store"] += len(frames)
+            log.info("resume: %d frame(s) of %d..%d handled from the store", len(frames), gap.seq_from, gap.seq_to)
+            if problem:
+                counts["resume_gaps"] += 1
+                log.warning("resume: %s", problem)
+                svc.event("resume_gap", camera, problem, severity="warning", seq=gap.seq_from)
+
+        def on_corners(msg: Message) -> None:
+            check_identity(msg.key, msg.batch, msg.stamp.source if msg.stamp else None)  # bridge/camera = the key's
+            if resume.pending and msg.batch.num_rows:
+                catch_up(int(msg.batch.column("seq")[0].as_py()), int(msg.batch.column("t_capture_ns")[0].as_py()))
+            handle(msg.batch)
+
+        svc.every(0.5, progress.tick, "progress")
+        svc.on_stop(progress.close)
+        svc.add_health(lambda: dict(counts))
         _Rebaseliner(svc, comp)
         svc.subscribe("corners", on_corners)
         return svc.run()
