@@ -90,6 +90,9 @@ class WeakTest:
         self.burst_z2 = float(burst_z) ** 2
         self.last = False
         self.run = 0  # consecutive frames beyond PERSIST_Z sigmas, signed by their side
+        # running sums over the window (sum v, sum v^2, sum var_frame), recomputed exactly at every wrap of the
+        # ring so rounding cannot accumulate: three numpy reductions per call were a sixth of compensate's time
+        self._s = self._s2 = self._sf = 0.0
 
     def update(self, value: float, var_frame: float, var_datum: float = 0.0) -> bool:
         """Add one frame's estimate and its variances; return whether the quantity is estimated in this frame.
@@ -98,17 +101,29 @@ class WeakTest:
         """
         if not (math.isfinite(value) and math.isfinite(var_frame) and var_frame > 0):
             return self.last
-        self.values[self.next] = value
-        self.var_frame[self.next] = var_frame
-        self.next = (self.next + 1) % len(self.values)
-        self.count = min(self.count + 1, len(self.values))
-        v = self.values[: self.count]
-        vf = float(self.var_frame[: self.count].mean())
-        mean = float(v.mean())
+        n = len(self.values)
+        i = self.next
+        if self.count == n:  # the oldest leaves the window
+            old, old_f = float(self.values[i]), float(self.var_frame[i])
+            self._s -= old
+            self._s2 -= old * old
+            self._sf -= old_f
+        self.values[i] = value
+        self.var_frame[i] = var_frame
+        self._s += value
+        self._s2 += value * value
+        self._sf += var_frame
+        self.next = (i + 1) % n
+        self.count = min(self.count + 1, n)
         m = self.count
-        varying = m >= MIN_FRAMES and float(v.var()) * m > (2.0 * vf + max(var_datum, 0.0)) * _chi2_isf(
-            VARIATION_P, m - 1
-        )
+        if self.next == 0:
+            self._s = float(self.values.sum())
+            self._s2 = float(np.dot(self.values, self.values))
+            self._sf = float(self.var_frame.sum())
+        vf = self._sf / m
+        mean = self._s / m
+        var = max(self._s2 / m - mean * mean, 0.0)
+        varying = m >= MIN_FRAMES and var * m > (2.0 * vf + max(var_datum, 0.0)) * _chi2_isf(VARIATION_P, m - 1)
         offset = mean * mean > self.burst_z2 * (max(var_datum, 0.0) + vf / self.count)
         sudden = (value - mean) ** 2 > self.burst_z2 * var_frame
         var_total = var_frame + max(var_datum, 0.0)
