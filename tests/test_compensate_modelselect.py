@@ -5,6 +5,7 @@ the datum from OK frames only, averaged, and persisted."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from compensate_scene import SLIDE, observe, pose, site, world_corners
 
 from bridgecam.app.evaluate import clear_two_reference_scene, with_methods
@@ -100,3 +101,23 @@ def test_datum_uses_only_ok_frames_averaged_and_a_restart_from_the_saved_datum_k
     for tid in ("P1", "P2"):
         assert abs(a[tid].dx_mm - b[tid].dx_mm) <= 2 * a[tid].sigma_dx_mm
         assert abs(a[tid].dy_mm - b[tid].dy_mm) <= 2 * a[tid].sigma_dy_mm
+
+
+def test_the_running_window_sums_equal_a_direct_computation_over_the_window() -> None:
+    """WeakTest keeps sum v, sum v^2 and sum var over its ring instead of reducing the window every frame; they
+    stay equal to the window's own mean and variance (to rounding) through wraps, skipped non-finite frames and
+    values far from zero."""
+    rng = np.random.default_rng(5)
+    for window, offset in ((2, 0.0), (7, 1e-3), (300, 0.0), (50, 25.0)):
+        w = WeakTest(window)
+        for k in range(2000):
+            value = offset + rng.normal(0.0, 1e-4) if rng.random() > 0.02 else float("nan")
+            w.update(value, 1e-8 * rng.uniform(0.5, 2.0), 1e-9)
+            m = w.count
+            if m == 0:
+                continue
+            v, vf = w.values[:m], w.var_frame[:m]
+            assert w._s / m == pytest.approx(v.mean(), rel=1e-9, abs=1e-15)
+            assert w._sf / m == pytest.approx(vf.mean(), rel=1e-9)
+            var = max(w._s2 / m - (w._s / m) ** 2, 0.0)
+            assert var == pytest.approx(v.var(), rel=1e-6, abs=1e-12 * max(1.0, offset * offset))
