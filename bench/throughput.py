@@ -100,7 +100,9 @@ def prerender(scenario: str, n: int) -> tuple[SiteConfig, list[messages.RoiFrame
     return site, frames, path
 
 
-def run_once(site, frames, site_path: Path, paced_fps: float | None) -> dict[str, float]:
+def run_once(
+    site, frames, site_path: Path, paced_fps: float | None, profile_dir: Path | None = None
+) -> dict[str, float]:
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     env = {**os.environ, "BRIDGECAM_LOG": "WARNING"}
@@ -111,6 +113,9 @@ def run_once(site, frames, site_path: Path, paced_fps: float | None) -> dict[str
         "store": ["--root", str(store_root / "store"), "--journal", str(store_root / "journal"), "--commit-s", "1"],
         "compensate": ["--state-dir", str(store_root / "compensate")],
     }
+    if profile_dir is not None:  # the worker thread of detect and compensate under cProfile
+        for name in ("detect", "compensate"):
+            extra[name] = [*extra.get(name, []), "--profile", str(profile_dir / f"{name}.pstats")]
     names = ("store", "compensate", "detect")
     for name in names:
         procs.append(
@@ -191,10 +196,14 @@ def run_once(site, frames, site_path: Path, paced_fps: float | None) -> dict[str
             def loop() -> bool:
                 i = state["i"]
                 if i == 0:
-                    # wait until detect's subscriber matches and compensate is up (liveliness)
+                    # readiness (DESIGN.md rule 14): every service's liveliness token, which each declares once
+                    # subscribed; a matching subscriber alone is not enough (the store also subscribes to regions,
+                    # for crops, and under load it came up long before detect, which then missed every frame)
+                    for name in names:
+                        if not svc.wait_for_service(name, 300.0):
+                            raise RuntimeError(f"{name} did not come up")
                     if not pub.wait_matching(60.0):
                         raise RuntimeError("detect never subscribed")
-                    time.sleep(1.0)
                     cpu0.update({n: _cpu_s(pid) for n, pid in pids.items()})
                     poller.start()
                     t_start[0] = time.monotonic()
@@ -305,8 +314,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenario", default="two-span")
     ap.add_argument("--rates", type=float, nargs="*", default=[90.0, 180.0], help="paced runs (frames/s)")
     ap.add_argument("--full", action="store_true", help="whole frames over shared memory instead of regions")
+    ap.add_argument(
+        "--profile",
+        action="store_true",
+        help="one run as fast as accepted with detect's and compensate's worker threads under cProfile: the top "
+        "functions of each by own time (bench/results/profile.txt); cProfile slows them, so no other figure",
+    )
     ns = ap.parse_args(argv)
     site, frames, path = (prerender_full if ns.full else prerender)(ns.scenario, ns.frames)
+    if ns.profile:
+        return _profile(site, frames, path, ns)
     rows = {"as fast as accepted": run_once(site, frames, path, None)}
     for fps in ns.rates:
         rows[f"paced at {fps:g} fps"] = run_once(site, frames, path, fps)
@@ -341,6 +358,31 @@ def main(argv: list[str] | None = None) -> int:
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     out = RESULTS.with_name("throughput_full.json") if ns.full else RESULTS
     out.write_text(json.dumps({"scenario": ns.scenario, "frames": ns.frames, "full": ns.full, "runs": rows}, indent=1))
+    path.unlink(missing_ok=True)
+    return 0
+
+
+def _profile(site, frames, path: Path, ns: argparse.Namespace) -> int:
+    """Hot paths: the functions with the most own time in detect's and compensate's worker threads."""
+    import io
+    import pstats
+
+    with tempfile.TemporaryDirectory(prefix="bridgecam-profile-") as tmp:
+        r = run_once(site, frames, path, None, profile_dir=Path(tmp))
+        out = io.StringIO()
+        out.write(
+            f"Hot paths, {ns.scenario}, {len(site.targets)} targets, {r['frames_received']} of {r['frames_sent']} "
+            f"frames as fast as accepted, worker threads under cProfile (which slows them)\n"
+        )
+        for name in ("detect", "compensate"):
+            st = pstats.Stats(str(Path(tmp) / f"{name}.pstats"), stream=out)
+            total = sum(v[2] for v in st.stats.values())  # type: ignore[attr-defined]
+            out.write(f"\n{name}: {total / max(r['frames_received'], 1) * 1e3:.2f} ms per frame on the worker\n")
+            st.sort_stats("tottime").print_stats(14)
+    text = out.getvalue()
+    text = "\n".join(line for line in text.splitlines() if not line.startswith(("   Ordered by", "   List reduced")))
+    print(text)
+    (RESULTS.parent / "profile.txt").write_text(text + "\n")
     path.unlink(missing_ok=True)
     return 0
 

@@ -83,3 +83,22 @@ def test_process_reports_a_missing_source_folder_clearly(tmp_path: Path) -> None
         timeout=60,
     )
     assert p.returncode == 2 and "does not exist" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_profile_writes_the_worker_threads_statistics_on_every_exit(tmp_path: Path) -> None:
+    """``--profile PATH`` (every service): cProfile statistics that pstats reads, also when the service exits
+    with an error (here a bad site config)."""
+    import pstats
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text('bridge = "b1"\n')
+    out = tmp_path / "compensate.pstats"
+    p = subprocess.run(
+        [sys.executable, "-m", "bridgecam.common.cli", "compensate", str(bad), "--profile", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert p.returncode == 2, p.stderr
+    stats = pstats.Stats(str(out))
+    assert any(fn == "load_site_or_exit" for (_, _, fn) in stats.stats)  # type: ignore[attr-defined]

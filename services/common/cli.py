@@ -109,10 +109,21 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         zenoh.init_log_from_env_or("error")
     run: Callable[[argparse.Namespace], int] = args._run
+    profile = getattr(args, "profile", None)
+    profiler = None
+    if profile:  # a service's worker runs on this thread: its hot path (bench/throughput.py --profile)
+        import cProfile
+
+        profiler = cProfile.Profile()
+        profiler.enable()
     try:
         return int(run(args) or 0)
     except KeyboardInterrupt:  # interrupted (SIGINT, or SIGTERM where a command maps it): never a success
         return 130
+    finally:
+        if profiler is not None:
+            profiler.disable()
+            profiler.dump_stats(profile)
 
 
 if __name__ == "__main__":

@@ -21,6 +21,12 @@ def add_service_arguments(p: argparse.ArgumentParser) -> None:
     add_zenoh_args(p)
     p.add_argument("--instance", default=None, help="instance id (default <host>-<pid>)")
     p.add_argument("--health-period-s", type=float, default=2.0, help="period of health records")
+    p.add_argument(
+        "--profile",
+        default=None,
+        metavar="PATH",
+        help="profile the worker thread (cProfile) and write its statistics (pstats) to PATH at exit",
+    )
 
 
 def load_site_or_exit(path: str) -> SiteConfig | None:

@@ -150,11 +150,15 @@ class RoiFrame:
 
     def _best(self, x0: int, y0: int, w: int, h: int) -> tuple[Image, tuple[int, int]] | None:
         best: tuple[int, tuple[int, int, int, int, int]] | None = None
+        x0, y0, w, h = int(x0), int(y0), int(w), int(h)
         for k, (cx, cy, a) in enumerate(self.crops):
-            c = clip_region((x0 - cx, y0 - cy, w, h), (a.shape[0], a.shape[1]))
-            if c is None:
+            # clip_region((x0 - cx, y0 - cy, w, h), a.shape) inlined: this loop runs for every crop on every
+            # window of every frame (420 times a frame with 10 targets; 8 % of detect's time as a call)
+            rx, ry = x0 - cx, y0 - cy
+            xa, ya = max(0, rx), max(0, ry)
+            xb, yb = min(a.shape[1], rx + w), min(a.shape[0], ry + h)
+            if xb <= xa or yb <= ya:
                 continue
-            xa, ya, xb, yb = c
             area = (xb - xa) * (yb - ya)
             if best is None or area > best[0]:
                 best = (area, (k, xa, ya, xb, yb))
