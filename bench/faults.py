@@ -449,6 +449,18 @@ class _Throttle:
             pass
 
 
+def _log_warnings(logs: Path, per_log: int = 15) -> None:
+    """The last ``per_log`` warning and error lines of every service's log (a failed run's diagnosis in the
+    test's captured log, when its folder is deleted)."""
+    for f in sorted(logs.glob("*.log")):
+        try:
+            lines = [ln for ln in f.read_text(errors="replace").splitlines() if " WARNING " in ln or " ERROR " in ln]
+        except OSError:
+            continue
+        if lines:
+            log.warning("%s, its last warnings:\n%s", f.name, "\n".join(lines[-per_log:]))
+
+
 def run_pipeline(
     fault: str = "link-cut",
     fault_s: float = 60.0,
@@ -658,6 +670,7 @@ def run_pipeline(
                         _wait(lambda: len(_stored(work / "store")[0]) >= len(got) > 0, 300.0)
                 except TimeoutError as exc:  # frames that never come are lost: reported as such below
                     log.warning("%s: the pipeline stopped short: %s (logs in %s)", fault, exc, work / "logs")
+                    _log_warnings(work / "logs")  # the logs go with a temporary folder: their warnings, for a diagnosis
                 with lock:
                     if fault == "link-cut":
                         caught = [e for e in spool_events if e[0] > t_restore and "caught up" in e[1]]

@@ -372,7 +372,8 @@ def _profile(site, frames, path: Path, ns: argparse.Namespace) -> int:
         out = io.StringIO()
         out.write(
             f"Hot paths, {ns.scenario}, {len(site.targets)} targets, {r['frames_received']} of {r['frames_sent']} "
-            f"frames as fast as accepted, worker threads under cProfile (which slows them)\n"
+            f"frames as fast as accepted, worker threads under cProfile (which slows them); "
+            f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs\n"
         )
         for name in ("detect", "compensate"):
             st = pstats.Stats(str(Path(tmp) / f"{name}.pstats"), stream=out)
