@@ -378,7 +378,9 @@ def _profile(site, frames, path: Path, ns: argparse.Namespace) -> int:
         for name in ("detect", "compensate"):
             st = pstats.Stats(str(Path(tmp) / f"{name}.pstats"), stream=out)
             total = sum(v[2] for v in st.stats.values())  # type: ignore[attr-defined]
-            out.write(f"\n{name}: {total / max(r['frames_received'], 1) * 1e3:.2f} ms per frame on the worker\n")
+            out.write(
+                f"\n{name}: {total / max(r['frames_received'], 1) * 1e3:.2f} ms of worker time per frame, idle waits included\n"
+            )
             st.sort_stats("tottime").print_stats(14)
     text = out.getvalue()
     text = "\n".join(line for line in text.splitlines() if not line.startswith(("   Ordered by", "   List reduced")))
