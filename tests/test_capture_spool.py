@@ -256,3 +256,45 @@ def test_capture_refuses_a_spool_bound_smaller_than_two_segments_with_a_clear_er
     )
     assert p.returncode == 2, p.stderr
     assert "cannot open the spool" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_after_a_return_only_a_probe_goes_until_the_consumer_reports_it_so_no_frame_is_lost_behind_a_later_one(
+    tmp_path: Path,
+) -> None:
+    """A central router restarted: the link is back and detect's token known before detect's subscription has
+    reached this end. With a wide window, frames sent then were lost while later ones arrived, and detect, which
+    measures each frame number once and in order, could not take them any more (seen: 9 frames lost in a secure
+    kill-router-central run). After a return the first new frame goes alone until detect reports it processed,
+    and it is sent again after ``resend_s`` without a report: every frame arrives, in order."""
+    clock = Clock()
+    heard: list[int] = []  # the consumer drops a frame at or below its newest (a copy)
+    deaf_until = [0.0]
+
+    def send(r: SpoolRecord) -> bool:
+        if clock.t >= deaf_until[0] and (not heard or r.frame_seq > heard[-1]):
+            heard.append(r.frame_seq)
+        return True  # the publisher cannot tell
+
+    ob = Outbox(
+        Spool(tmp_path, 1 << 20, 4096, tail_s=60.0, clock=clock), send, lambda e: None, clock=clock, resend_s=2.0
+    )
+    linked = True
+    for i in range(120):
+        if i == 40:
+            linked = False  # the central router is killed
+        if i == 45:
+            linked = True  # ... and back: its routes to detect come 1.5 s later
+            deaf_until[0] = clock.t + 1.5
+        ob.put(rec(i))
+        acked = heard[-1] if heard else -1
+        ob.pump(linked, max_seq=acked + 100, acked=acked)
+        clock.t += 0.1
+    for _ in range(1000):
+        if not ob.spool.pending:
+            break
+        acked = heard[-1]
+        ob.pump(True, max_seq=acked + 100, acked=acked)
+        clock.t += 0.1
+    assert heard == list(range(120))
+    c = ob.counters()["spool"]
+    assert c["probes"] == 1 and c["resends"] >= 1, c  # the probe went nowhere once and was sent again

@@ -74,6 +74,10 @@ class Outbox:
         self._t_progress = clock()  # when it last advanced, or when a resend or a return restarted the wait
         self.resends = 0  # go-back-N rewinds
         self.resent = 0  # records they put back
+        # after a return, one probe: the first new frame goes alone until the consumer reports it processed
+        self._probing = False
+        self._probe_seq: int | None = None
+        self.probes = 0  # returns that waited on a probe
 
     def put(self, record: SpoolRecord) -> None:
         """Write ``record`` behind everything queued (it is sent by :meth:`pump`)."""
@@ -129,6 +133,8 @@ class Outbox:
         if not self.linked:
             self.linked = True
             self.t_back = self._t_progress = now
+            self._probing, self._probe_seq = True, None
+            self.probes += 1
             log.info("central consumers reachable again: replaying %d spooled messages", self.spool.pending)
         elif acked is not None and self.sent_seq > acked and now - self._t_progress > self.resend_s:
             n = self.spool.rewind_after(acked)
@@ -143,10 +149,22 @@ class Outbox:
                     self.resend_s,
                     n,
                 )
+        if self._probing and (acked is None or (self._probe_seq is not None and self._acked >= self._probe_seq)):
+            self._probing = False  # the probe was processed (or the consumer reports nothing to wait on)
         sent = 0
         while (rec := self.spool.peek()) is not None:
             if max_seq is not None and rec.frame_seq > max_seq:
                 break
+            if self._probing and rec.frame_seq > self._acked:
+                # the probe (module docstring): frames the consumer has processed go as they are (copies); the
+                # first new one goes alone, and the rest waits until it is reported processed, so nothing is sent
+                # into a route that is not there yet (detect's subscription can reach this end after its token
+                # and after another subscriber's, and detect measures each frame number once, in order: frames
+                # lost before a later one arrived could not be taken any more). No report for resend_s: sent again.
+                if self._probe_seq is None:
+                    self._probe_seq = rec.frame_seq
+                elif rec.frame_seq > self._probe_seq:
+                    break
             if not self._send(rec):
                 self.send_failures += 1
                 break
@@ -185,5 +203,6 @@ class Outbox:
                 "send_failures": self.send_failures,
                 "resends": self.resends,
                 "resent": self.resent,
+                "probes": self.probes,
             }
         }
