@@ -31,8 +31,10 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent / "tests"))  # the exact synthetic scene of the compensation tests
+sys.path.insert(0, str(HERE))  # faults: the same /proc reader as the fault matrix's RSS series
 
 from compensate_scene import SLIDE, observe, pose, site, world_corners  # noqa: E402
+from faults import _peak_rss_mb  # noqa: E402
 
 from bridgecam.app.supervisor import spawn, terminate, wait_listening  # noqa: E402
 from bridgecam.common.net import free_port  # noqa: E402
@@ -43,16 +45,6 @@ from bridgecam.schemas import messages as m  # noqa: E402
 from bridgecam.schemas.keys import Keys  # noqa: E402
 
 RESULTS = HERE / "results" / "memory.json"
-
-
-def _rss_mb(pid: int) -> float | None:
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
-    except OSError:
-        return None
-    return None
 
 
 def _slope(points: list[tuple[int, float]], lo: int, hi: int) -> float | None:
@@ -112,7 +104,7 @@ def run(frames: int, rate_hz: float) -> dict[str, object]:
                     while True:
                         with lock:
                             done = handled["seq"] + 1
-                        if (r := _rss_mb(comp.pid)) is not None:
+                        if (r := _peak_rss_mb(comp.pid, "VmRSS")) is not None:
                             samples.append((time.monotonic() - t0, done, r))
                         if stop.wait(1.0):
                             return

@@ -116,6 +116,17 @@ def test_rewind_after_puts_back_only_what_went_after_the_consumers_last_frame(tm
     assert sp.counters.rewound == 8
 
 
+def _pump_until_sent(ob: Outbox, heard: list[int], clock: Clock, window: int) -> None:
+    """Pump a linked outbox, the consumer reporting the last frame it heard, until the spool is empty (at most
+    1,000 pumps of 0.1 s: bounded, so a window that never opens again fails the test instead of hanging it)."""
+    for _ in range(1000):
+        if not ob.spool.pending:
+            return
+        acked = heard[-1]
+        ob.pump(True, max_seq=acked + window, acked=acked)
+        clock.t += 0.1
+
+
 def test_the_outbox_sends_again_what_went_where_no_consumer_heard_it(tmp_path: Path) -> None:
     """Go-back-N: after a return, this end can know a subscriber (the view's) and detect's token before detect's
     own subscription has reached it; what is sent meanwhile is lost on the way. With the window (flow control)
@@ -139,12 +150,7 @@ def test_the_outbox_sends_again_what_went_where_no_consumer_heard_it(tmp_path: P
         acked = heard[-1] if heard else -1
         ob.pump(True, max_seq=acked + 3, acked=acked)
         clock.t += 0.1
-    for _ in range(1000):  # bounded: without the resend the window never opens again
-        if not ob.spool.pending:
-            break
-        acked = heard[-1]
-        ob.pump(True, max_seq=acked + 3, acked=acked)
-        clock.t += 0.1
+    _pump_until_sent(ob, heard, clock, window=3)  # without the resend the window never opens again
     assert heard == list(range(60))
     c = ob.counters()["spool"]
     assert c["resends"] >= 1 and c["resent"] >= 3, c  # frames 10..12 (the window) went nowhere: sent again
@@ -289,12 +295,7 @@ def test_after_a_return_only_a_probe_goes_until_the_consumer_reports_it_so_no_fr
         acked = heard[-1] if heard else -1
         ob.pump(linked, max_seq=acked + 100, acked=acked)
         clock.t += 0.1
-    for _ in range(1000):
-        if not ob.spool.pending:
-            break
-        acked = heard[-1]
-        ob.pump(True, max_seq=acked + 100, acked=acked)
-        clock.t += 0.1
+    _pump_until_sent(ob, heard, clock, window=100)
     assert heard == list(range(120))
     c = ob.counters()["spool"]
     assert c["probes"] == 1 and c["resends"] >= 1, c  # the probe went nowhere once and was sent again

@@ -12,7 +12,7 @@ The frames in between are not lost: the store keeps every corners message. So:
   drops the copies, whose identity is logical). A first run writes the frame before its first one at once, so
   that a crash before the first tick resumes from there.
 - At start, the first frame after that one decides (:class:`Resume`): when it is later than the next frame,
-  the frames in between are read from the store's corners (:func:`fetch_frames`, a history query; the store
+  the frames in between are read from the store's corners (:func:`recover` through :func:`store_fetch`, a history query; the store
   commits its journal's tail before answering) and handled in order before it. Frames the cache replays that
   were handled already are handled again (the store drops the copies).
 - What the store cannot give (no store answers, or it has not reached the frame within ``wait_s``) is
@@ -32,6 +32,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
@@ -140,9 +141,14 @@ def frames_in(table: pa.Table, gap: Gap) -> list[pa.RecordBatch]:
         return []
     seq = table.column("seq")
     table = table.filter(pc.and_(pc.greater_equal(seq, gap.seq_from), pc.less_equal(seq, gap.seq_to)))
+    if table.num_rows == 0:
+        return []
+    table = table.sort_by("seq").combine_chunks()  # one pass, not a filter per frame (a gap can be long); stable
+    seqs = table.column("seq").to_numpy()
+    starts = np.flatnonzero(np.r_[True, seqs[1:] != seqs[:-1]])
     out: list[pa.RecordBatch] = []
-    for s in sorted(set(table.column("seq").to_pylist())):
-        rows = table.filter(pc.equal(table.column("seq"), s))
+    for a, b in zip(starts, [*starts[1:], len(seqs)], strict=True):
+        rows = table.slice(int(a), int(b - a))
         tid = rows.column("target_id").to_pylist()
         keep = [i for i, t in enumerate(tid) if t not in tid[:i]]  # the same row stored twice
         out.append(rows.take(keep).combine_chunks().to_batches()[0])
@@ -188,30 +194,18 @@ def store_fetch(session: Any, query_key: str, timeout_s: float = 30.0) -> Fetch:
 
     ``session`` must not be the one the corners arrive on: while the worker waits for the answer, the corners
     fill that session's inbox and then its link, and the store's replies would queue behind them (a deadlock,
-    seen). The service opens a session of its own for the catch-up (:func:`side_session`)."""
-    import zenoh
-
-    from bridgecam.schemas.codec import MessageError, decode
+    seen). The service opens a session of its own for the catch-up."""
+    from bridgecam.common.history_client import HistoryError, history_replies
 
     def fetch(gap: Gap) -> pa.Table | None:
-        replies = session.get(
-            f"{query_key}?stream=corners;from={gap.t_from_ns};to={gap.t_to_ns}",
-            zenoh.handlers.FifoChannel(64),
-            consolidation=zenoh.ConsolidationMode.NONE,  # several replies on one key (DESIGN.md rule 13)
-            timeout=timeout_s,
-        )
-        batches, answered = [], False
-        for reply in replies:
-            if reply.ok is None:
-                log.warning("resume: the store answered with an error: %s", reply.err.payload.to_string())
-                continue
-            answered = True
-            try:
-                batches.append(decode(reply.ok.payload.to_bytes(), expected="corners").batch)
-            except MessageError as exc:
-                log.warning("resume: a bad reply from the store: %s", exc)
-        if not answered:
+        params = {"stream": "corners", "from": gap.t_from_ns, "to": gap.t_to_ns}
+        try:
+            batches = list(history_replies(session, query_key, params, "corners", timeout_s))
+        except HistoryError as exc:
+            log.warning("resume: %s", exc)
             return None
-        return pa.Table.from_batches(batches) if batches else pa.table({"seq": pa.array([], pa.int64())})
+        if not batches:
+            return None
+        return pa.Table.from_batches(batches)
 
     return fetch

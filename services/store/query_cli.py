@@ -10,8 +10,8 @@ import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 import zenoh
 
+from bridgecam.common.history_client import history_replies
 from bridgecam.common.zconfig import add_zenoh_args, zenoh_config
-from bridgecam.schemas.codec import MessageError, decode
 from bridgecam.schemas.keys import Keys
 from bridgecam.store.fs import filesystem_for
 from bridgecam.store.history import query_history
@@ -41,32 +41,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def fetch_over_zenoh(args: argparse.Namespace) -> pa.Table:
     keys = Keys(args.bridge, args.camera)
-    params = [f"stream={args.stream}"]
-    if args.target:
-        params.append(f"target={args.target}")
-    if args.from_ns is not None:
-        params.append(f"from={args.from_ns}")
-    if args.to_ns is not None:
-        params.append(f"to={args.to_ns}")
-    if args.limit is not None:
-        params.append(f"limit={args.limit}")
-    batches = []
+    params: dict[str, object] = {"stream": args.stream}
+    for name, value in (("target", args.target), ("from", args.from_ns), ("to", args.to_ns), ("limit", args.limit)):
+        if value is not None and value != "":
+            params[name] = value
     with zenoh.open(zenoh_config(args)) as session:
-        # the store answers in several batches on one key: without NONE zenoh keeps only the latest (rule 13);
-        # the replies come through a bounded FIFO channel, so they are streamed, not buffered by zenoh
-        replies = session.get(
-            f"{keys.query}?{';'.join(params)}",
-            zenoh.handlers.FifoChannel(64),
-            consolidation=zenoh.ConsolidationMode.NONE,
-            timeout=args.timeout_s,
-        )
-        for reply in replies:
-            if reply.ok is None:
-                raise RuntimeError(f"store answered with an error: {reply.err.payload.to_string()}")
-            try:
-                batches.append(decode(reply.ok.payload.to_bytes(), expected=args.stream).batch)
-            except MessageError as exc:
-                raise RuntimeError(f"bad reply: {exc}") from None
+        batches = list(history_replies(session, keys.query, params, args.stream, args.timeout_s))
     if not batches:
         raise RuntimeError(f"no store answered on {keys.query} within {args.timeout_s:g} s")
     return pa.Table.from_batches(batches)
