@@ -485,13 +485,36 @@ def _d_board(centre, angle_deg, skew_deg=0.0, white=220.0, black=30.0, blur=1.0)
     )
 
 
+def censored_information(mean: np.ndarray, sigma: np.ndarray, full_scale: float, quantum: float) -> np.ndarray:
+    """Share of a pixel's Gaussian Fisher information about its mean that survives clipping at 0 and full scale.
+
+    A pixel reads ``clip(round(X), 0, full_scale)``, ``X ~ N(mean, sigma^2)``: a reading at full scale says only
+    ``X >= full_scale - quantum / 2`` (a censored observation, Tobit). Its information about the mean is
+    ``(Phi(z) - z phi(z) + phi(z)^2 / Q(z)) / sigma^2`` with ``z = (c - mean) / sigma`` at the clipping level ``c``
+    (and the same from below at ``quantum / 2``): 1 far below the clip, 0 far above it, in between near it. Clipped
+    pixels are not worthless near the edge and unclipped ones near the clip carry less than a free pixel.
+    """
+    from scipy.special import log_ndtr, ndtr
+
+    def share(z: np.ndarray) -> np.ndarray:
+        log_phi = -0.5 * z * z - 0.5 * math.log(2.0 * math.pi)
+        return ndtr(z) - z * np.exp(log_phi) + np.exp(2.0 * log_phi - log_ndtr(-z))
+
+    hi = share((full_scale - 0.5 * quantum - mean) / sigma)
+    lo = share((mean - 0.5 * quantum) / sigma)
+    return np.clip(hi * lo, 0.0, 1.0)
+
+
 def _d_crb(centre, angle_deg, white, optics, sensor, origin, R):
     """Per-axis CRB (2 corners, 2 axes) px, with the nuisance parameters known and unknown.
 
     Fisher information of the exact optics render over each corner's window, from central differences in the
     position (x, y) and, for the nuisance version, in black, white, blur, rotation and skew; the sensor's
-    level-dependent variance (read + shot + 1/12 quantisation); clipped pixels carry no information.
-    Returns ``(crb_known (2, 2), crb_nuisance (2, 2))``.
+    level-dependent variance (read + shot + 1/12 quantisation); near and beyond the clipping levels each pixel
+    carries its censored share (:func:`censored_information`).
+    ``crb_grad``: the illumination's offset and contrast gradients (x, y) unknown as well, the bound for a
+    detector that does not assume a flat illumination (what the gradient and vignetting conditions demand).
+    Returns ``(crb_known (2, 2), crb_nuisance (2, 2), crb_grad (2, 2))``.
     """
     from bridgecam.sim.optics import render_optics
 
@@ -513,7 +536,7 @@ def _d_crb(centre, angle_deg, white, optics, sensor, origin, R):
     I0 = render_optics(D_SHAPE, [board], optics, origin_xy_px=origin)
     G = {n: (rend(n, h) - rend(n, -h)) / (2 * h) * k for n, h in steps.items()}
     var = sensor.variance_out(I0)
-    live = (I0 * k < sensor.full_scale) & (I0 > 0)
+    info = censored_information(I0 * k, np.sqrt(var), sensor.full_scale, quantum=0.0 if sensor.bits == 0 else 1.0)
     # rotation and skew move the corners (they turn about the plate centre): per corner, the derivative about the
     # corner itself is the one with the corner's own motion removed
     dc = {}
@@ -522,12 +545,12 @@ def _d_crb(centre, angle_deg, white, optics, sensor, origin, R):
         kw_p[n] += steps[n]
         kw_m[n] -= steps[n]
         dc[n] = (_d_board(**kw_p).inner_corners_px() - _d_board(**kw_m).inner_corners_px()) / (2 * steps[n])
-    known, nuis = [], []
+    known, nuis, grad = [], [], []
     for ci, c in enumerate(board.inner_corners_px()):
         x0 = int(np.rint(c[0])) - R - int(origin[0])
         y0 = int(np.rint(c[1])) - R - int(origin[1])
         sl = (slice(y0, y0 + 2 * R + 1), slice(x0, x0 + 2 * R + 1))
-        w = np.where(live[sl], 1.0 / var[sl], 0.0).ravel()
+        w = (info[sl] / var[sl]).ravel()
         cols = []
         for n in steps:
             col = G[n][sl].ravel()
@@ -538,7 +561,15 @@ def _d_crb(centre, angle_deg, white, optics, sensor, origin, R):
         F = J.T @ (J * w[:, None])
         known.append(np.sqrt(np.diag(np.linalg.inv(F[:2, :2]))))
         nuis.append(np.sqrt(np.diag(np.linalg.inv(F))[:2]))
-    return np.array(known), np.array(nuis)
+        # the illumination unknown too: offset and contrast gradients across the window, x and y
+        yy, xx = np.mgrid[sl[0], sl[1]]
+        wx = (xx + origin[0] - c[0]).ravel().astype(float)
+        wy = (yy + origin[1] - c[1]).ravel().astype(float)
+        level = (I0[sl].ravel() - 0.5 * (white + base["black"])) * k
+        Jg = np.concatenate([J, np.stack([wx, wy, wx * level, wy * level], axis=1)], axis=1)
+        Fg = Jg.T @ (Jg * w[:, None])
+        grad.append(np.sqrt(np.diag(np.linalg.inv(Fg))[:2]))
+    return np.array(known), np.array(nuis), np.array(grad)
 
 
 def part_d(rng, n_boards, n_frames):
@@ -549,7 +580,7 @@ def part_d(rng, n_boards, n_frames):
     rows = []
     h264_note = None
     for name, optics, sensor, bkw, origin, post in _d_conditions():
-        errs, crbs, crbs_n, sys_errs, n_total, n_ok = [], [], [], [], 0, 0
+        errs, crbs, crbs_n, crbs_g, sys_errs, n_total, n_ok = [], [], [], [], [], 0, 0
         bpp: list[float] = []
         t0 = time.perf_counter()
         for _ in range(n_boards):
@@ -559,7 +590,8 @@ def part_d(rng, n_boards, n_frames):
             board = _d_board(centre, angle, white=white)
             irr = render_optics(D_SHAPE, [board], optics, origin_xy_px=origin)
             truth = board.inner_corners_px()
-            ck, cn = _d_crb(centre, angle, white, optics, sensor, origin, R)
+            ck, cn, cg = _d_crb(centre, angle, white, optics, sensor, origin, R)
+            crbs_g.append(cg)
             crbs.append(ck)
             crbs_n.append(cn)
             # systematic error: the noise-free irradiance through the sensor's scale and clipping, not rounded
@@ -588,6 +620,7 @@ def part_d(rng, n_boards, n_frames):
         rms = float(np.sqrt(np.mean(e[ok] ** 2)))
         crb = float(np.sqrt(np.mean(np.square(crbs))))
         crb_n = float(np.sqrt(np.mean(np.square(crbs_n))))
+        crb_g = float(np.sqrt(np.mean(np.square(crbs_g))))
         bias = np.mean(e[ok], axis=0)
         sys_e = np.concatenate(sys_errs)
         sys_max = float(np.nanmax(np.abs(sys_e))) if np.any(np.isfinite(sys_e)) else float("nan")
@@ -599,6 +632,8 @@ def part_d(rng, n_boards, n_frames):
                 "crb_axis_px": crb,
                 "crb_nuisance_axis_px": crb_n,
                 "ratio_to_crb": rms / crb_n,
+                "crb_gradient_axis_px": crb_g,
+                "ratio_to_crb_gradient": rms / crb_g,
                 "systematic_max_abs_px": sys_max,
                 "bias_xy_px": [float(v) for v in bias],
                 "bias_se_px": rms / math.sqrt(max(int(ok.sum()), 1)),
@@ -620,7 +655,7 @@ def format_part_d(d: dict) -> str:
         f"weighted fit with the noise estimated from the data (noise_model='auto'). Limits: RMS <= "
         f"{RMS_OVER_CRB_LIMIT} x CRB, |bias| <= {BIAS_LIMIT_PX} px",
         f"{'condition':40s} {'rms/axis':>9s} {'CRB':>8s} {'CRB_nui':>8s} {'ratio':>6s} {'sys|max|':>8s} "
-        f"{'bias x':>8s} {'bias y':>8s} {'(se)':>7s} {'cover':>6s} result",
+        f"{'bias x':>8s} {'bias y':>8s} {'(se)':>7s} {'cover':>6s} result     {'CRB_ill':>8s} {'ratio':>6s}",
     ]
     for r in d["rows"]:
         if "skipped" in r:
@@ -630,15 +665,19 @@ def format_part_d(d: dict) -> str:
         lines.append(
             f"{r['condition']:40s} {r['rms_axis_px']:9.5f} {r['crb_axis_px']:8.5f} {r['crb_nuisance_axis_px']:8.5f} "
             f"{r['ratio_to_crb']:6.2f} {r['systematic_max_abs_px']:8.5f} {r['bias_xy_px'][0]:+8.5f} {r['bias_xy_px'][1]:+8.5f} {r['bias_se_px']:7.5f} "
-            f"{100 * r['coverage']:5.1f}% {res}"
+            f"{100 * r['coverage']:5.1f}% {res:10s} {r['crb_gradient_axis_px']:8.5f} {r['ratio_to_crb_gradient']:6.2f}"
         )
     lines += [
         "    CRB: Fisher information of the exact render (finite differences) with the sensor's variance (read + shot",
-        "    + 1/12 DN^2 quantisation), clipped pixels excluded; CRB with the position alone unknown, CRB_nui with black,",
+        "    + 1/12 DN^2 quantisation), clipped pixels by their censored share; CRB with the position alone unknown, CRB_nui with black,",
         "    white, blur, rotation and skew unknown too (the bound for a detector that does not know them; the two agree",
         "    unless clipping breaks the corner's symmetry). ratio = rms / CRB_nui. sys|max| = largest error on the",
         "    noise-free image (scaled and clipped, not rounded): the model-mismatch bias, limit 0.002 px. bias x/y",
         "    (se) = mean error of the noisy corners and its standard error. JPEG/H.264: CRB of the uncompressed frame.",
+        "    CRB_ill (no limit) = CRB_nui with the illumination unknown too (offset and contrast gradients across the",
+        "    window, x and y), the bound for a detector that does not assume a flat illumination, as the gradient and",
+        "    vignetting conditions require; the limit stays on CRB_nui. Where the white squares are clipped the",
+        "    gradients are seen only on the black squares and the edges, so that bound is far above CRB_nui.",
     ]
     h264 = [r for r in d["rows"] if "h264_bits_per_pixel" in r]
     if h264:
@@ -704,7 +743,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING)
     rng = np.random.default_rng(args.seed)
     if args.mismatch:
-        d = part_d(rng, *((2, 4) if args.quick else (3, 10)))
+        d = part_d(rng, *((2, 4) if args.quick else (4, 30)))
         print(format_part_d(d))
         out = OUT.parent / "corners_mismatch.json"
         out.write_text(json.dumps({"d_mismatch": d, "seed": args.seed, "quick": args.quick}, indent=1, default=float))
@@ -747,7 +786,7 @@ def main(argv: list[str] | None = None) -> int:
         "    chess-corners: detector + refiner on a 41x41 crop per corner; "
         "pyidi: per point per frame incl. its frame loop"
     )
-    d = part_d(rng, *((2, 4) if args.quick else (3, 10)))
+    d = part_d(rng, *((2, 4) if args.quick else (4, 30)))
     print(format_part_d(d))
     res = {
         "a_accuracy": a,

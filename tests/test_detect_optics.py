@@ -144,3 +144,43 @@ def test_shot_noise_weighted_fit_is_unbiased_and_estimates_the_gain():
     e = np.concatenate(errs)
     rms = float(np.sqrt(np.mean(e**2)))
     assert np.all(np.abs(e.mean(axis=0)) < BIAS_LIMIT_PX + 3 * rms / np.sqrt(len(e)))
+
+
+def test_censored_tail_terms_match_the_normal_distribution():
+    """-log Q(z) and phi(z) / Q(z) of the censored likelihood, across the switch to the asymptotic tail."""
+    from scipy.special import log_ndtr
+    from scipy.stats import norm
+
+    from bridgecam.detect.xcorner import _censored_terms
+
+    for z in (-8.0, -3.0, -0.5, 0.0, 0.7, 4.0, 12.0, 29.9, 30.1, 45.0):
+        nlq, lam = _censored_terms(z)
+        ref_nlq = -float(log_ndtr(-z))
+        ref_lam = float(np.exp(norm.logpdf(z) - log_ndtr(-z)))
+        assert abs(nlq - ref_nlq) <= 1e-9 * max(1.0, ref_nlq)
+        assert abs(lam - ref_lam) <= 1e-6 * max(1.0, ref_lam)
+
+
+def test_clipped_pixels_enter_by_their_censored_likelihood():
+    """Blurred edges that run into the clip: the censored fit (clipped pixels say "at least full scale") is less
+    noisy than leaving them out, on the same noisy frames, and unbiased."""
+    rng = np.random.default_rng(8)
+    sensor = Sensor(bits=8, read_noise_dn=2.0)
+    errs = {True: [], False: []}
+    for _ in range(3):
+        b = _board(rng, white=400.0, blur=3.0)
+        irr = render_optics(SHAPE, [b], Optics())
+        truth = b.inner_corners_px()
+        for _ in range(30):
+            img = sensor.expose(irr, rng)
+            assert np.mean(img == 255) > 0.2
+            guess = truth + rng.uniform(-1, 1, truth.shape)
+            first = fit_xcorners(img, guess, R)  # unweighted: the clipped pixels are left out
+            noise = noise_model_from_fit(first)
+            for censored in (True, False):
+                fit = fit_xcorners(img, guess, R, noise_model=noise, quantum_dn=1.0 if censored else None)
+                assert fit.converged.all()
+                errs[censored].append(fit.xy_px - truth)
+    rms = {k: float(np.sqrt(np.mean(np.square(np.concatenate(v))))) for k, v in errs.items()}
+    assert rms[True] < 0.99 * rms[False], rms
+    assert np.all(np.abs(np.concatenate(errs[True]).mean(axis=0)) < BIAS_LIMIT_PX)

@@ -27,6 +27,7 @@ from bridgecam.detect.xcorner import (
     fit_xcorner_patches,
     image_full_scale_dn,
     noise_model_from_fit,
+    quantum_of,
 )
 from bridgecam.schemas.site import DetectConfig, SiteConfig, TargetConfig
 from bridgecam.schemas.types import FrameObservations, TargetObservation, TargetStatus
@@ -376,6 +377,7 @@ class Tracker:
             "censor_dn": (0.0, fs),
             "min_contrast_dn": MIN_CONTRAST_DN * self.dn_scale,
             "noise_model": self._noise,
+            "quantum_dn": None if self._dtype is None else quantum_of(self._dtype),
         }
 
     def _update_noise(self, fit: CornerFit) -> None:

@@ -47,6 +47,9 @@ log = logging.getLogger(__name__)
 
 N_PARAMS = 11  # cx, cy, theta1, theta2, s, a, b, and the offset and amplitude gradients (x, y)
 _SQRT2 = math.sqrt(2.0)
+_INV_SQRT2 = 1.0 / _SQRT2
+_INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
+_LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 _TWO_OVER_SQRTPI = 2.0 / math.sqrt(math.pi)
 _U_CUT = 5.5  # |erf argument| beyond which erf = +-1 to 1e-14 and its derivative is 0 (symmetric: keeps the model odd)
 _STEP_TOL_PX = 2e-3  # a position step below this is applied without re-evaluating and ends the iteration;
@@ -189,8 +192,31 @@ def _pixel_model(p: F64, dx: float, dy: float, wx: float, wy: float, geo: tuple[
 
 
 @nb.njit(cache=True, fastmath=False)
+def _censored_terms(z: float) -> tuple[float, float]:
+    """``(-log Q(z), phi(z) / Q(z))`` of the standard normal tail ``Q(z) = P(N(0, 1) > z)``, stable for large z."""
+    if z < 30.0:
+        q = 0.5 * math.erfc(z * _INV_SQRT2)
+        phi = math.exp(-0.5 * z * z) * _INV_SQRT_2PI
+        return -math.log(q), phi / q
+    # asymptotic tail: Q(z) ~ phi(z) / z (1 - 1/z^2 + 3/z^4 - 15/z^6)
+    u = 1.0 / (z * z)
+    series = u * (-1.0 + u * (3.0 - 15.0 * u))
+    return 0.5 * z * z + math.log(z) + _LOG_SQRT_2PI - math.log1p(series), z / (1.0 + series)
+
+
+@nb.njit(cache=True, fastmath=False)
 def _normal_equations(
-    patch: F64, ox: float, oy: float, p: F64, H: F64, g: F64, W: F64, fill_w: bool, censor: F64, stats: F64
+    patch: F64,
+    ox: float,
+    oy: float,
+    p: F64,
+    H: F64,
+    g: F64,
+    W: F64,
+    fill_w: bool,
+    censor: F64,
+    half_q: float,
+    stats: F64,
 ) -> tuple[float, float, int]:
     """Accumulate the weighted ``J^T W J`` (H, 11x11) and ``J^T W r`` (g) of the corner model over one patch.
 
@@ -198,8 +224,13 @@ def _normal_equations(
     entries on entry and receives ``w = 1 / (read + gain * max(I_model, 0))`` at the current parameters (the
     weights then stay fixed for the rest of the fit, an iteratively reweighted fit with one reweighting, so the
     Levenberg-Marquardt steps decrease one fixed objective). Pixels at or beyond the censoring levels
-    ``censor = (lo, hi)`` (clipped: saturated or black) are left out. Returns ``(chi2, SSR, n_used)``; ``stats``
-    receives ``(sum r^2, sum I r^2, sum I, sum I^2, n)`` of the used pixels (:func:`noise_model_from_fit`).
+    ``censor = (lo, hi)`` (clipped: saturated or black) are censored observations: with ``half_q >= 0`` each enters
+    by its censored likelihood (Tobit), ``-2 log Q(z)`` with ``z = (hi - half_q - I_model) / sigma`` (from below
+    ``(I_model - lo - half_q) / sigma``), ``half_q`` half the quantisation step (a reading at full scale says only
+    that the level was at least ``hi - half_q``), so a pixel near the clip is neither trusted as a reading nor thrown
+    away; with ``half_q < 0`` (no noise model: sigma unknown) they are left out. Returns ``(objective, SSR,
+    n_used)`` (the objective is chi-square plus the censored terms); ``stats`` receives ``(sum r^2, sum I r^2,
+    sum I, sum I^2, n)`` of the unclipped pixels (:func:`noise_model_from_fit`).
 
     The 66 products of the symmetric 11x11 matrix are scalar accumulators (registers, not memory: 2.5x faster
     than an array); the geometric rows (0-4) are skipped away from both edges, where they vanish.
@@ -228,26 +259,46 @@ def _normal_equations(
         wy = oy + i - wcy
         for j in range(nw):
             v = patch[i, j]
-            if v <= lo or v >= hi:
-                continue
+            cens = 0
+            if v <= lo:
+                if half_q < 0.0:
+                    continue
+                cens = -1
+            elif v >= hi:
+                if half_q < 0.0:
+                    continue
+                cens = 1
             dx = ox + j - cx
             wx = ox + j - wcx
             model, e12, A1, A2, d1, d2, t1, t2 = _pixel_model(p, dx, dy, wx, wy, geo)
-            r = v - model
             if fill_w:
                 w = 1.0 / (read_var + gain * max(model, 0.0))
                 W[i, j] = w
             else:
                 w = W[i, j]
-            wr = w * r
-            chi2 += wr * r
-            ssr += r * r
-            n_used += 1
-            r2 = r * r
-            s_r2 += r2
-            s_ir2 += model * r2
-            s_i += model
-            s_ii += model * model
+            if cens == 0:
+                r = v - model
+                wr = w * r
+                chi2 += wr * r
+                ssr += r * r
+                n_used += 1
+                r2 = r * r
+                s_r2 += r2
+                s_ir2 += model * r2
+                s_i += model
+                s_ii += model * model
+            else:
+                sd = 1.0 / math.sqrt(w)
+                z = (hi - half_q - model) / sd if cens > 0 else (model - lo - half_q) / sd
+                if z < -8.0:
+                    continue  # far beyond the clip: the reading was certain, it carries no information
+                nlq, lam = _censored_terms(z)
+                chi2 += 2.0 * nlq
+                wc = lam * (lam - z) * w  # the censored pixel's information about its level
+                if not wc > 0.0:
+                    continue
+                r = (lam / sd if cens > 0 else -lam / sd) / wc  # so that wc * r is half the objective's slope
+                w = wc
             # linear columns: b, a, offset gradient (x, y), amplitude gradient (x, y)
             J5 = e12
             J7 = wx
@@ -514,7 +565,7 @@ def _cold_start(patch: F64, ox: float, oy: float, gx: float, gy: float, p: F64) 
 
 @nb.njit(cache=True, fastmath=False)
 def _lm_fit_one(
-    patch: F64, ox: float, oy: float, p: F64, max_iter: int, noise: F64, censor: F64, ws: F64, W: F64
+    patch: F64, ox: float, oy: float, p: F64, max_iter: int, noise: F64, censor: F64, half_q: float, ws: F64, W: F64
 ) -> tuple:
     """Levenberg-Marquardt fit of one patch from the start ``p`` (updated in place).
 
@@ -535,7 +586,7 @@ def _lm_fit_one(
     status = _ST_MAXITER
     W[0, 0] = noise[0]
     W[0, 1] = noise[1]
-    chi2, ssr, npix = _normal_equations(patch, ox, oy, p, H, g, W, True, censor, stats)
+    chi2, ssr, npix = _normal_equations(patch, ox, oy, p, H, g, W, True, censor, half_q, stats)
     evals = 1
     lam = 1e-3
     if not math.isfinite(chi2):
@@ -563,7 +614,7 @@ def _lm_fit_one(
             pn[i] = p[i] + delta[i]
         if pn[4] < _MIN_BLUR_PX:
             pn[4] = _MIN_BLUR_PX
-        chi2_n, ssr_n, npix_n = _normal_equations(patch, ox, oy, pn, Hn, gn, W, False, censor, stats_n)
+        chi2_n, ssr_n, npix_n = _normal_equations(patch, ox, oy, pn, Hn, gn, W, False, censor, half_q, stats_n)
         evals += 1
         if math.isfinite(chi2_n) and chi2_n <= chi2:
             for i in range(n):
@@ -597,6 +648,7 @@ def _fit_batch(
     max_iter: int,
     noise: F64,
     censor: F64,
+    half_q: float,
     cov_xy: F64,
     fit_out: F64,
     iters_out: NDArray[np.int64],
@@ -604,7 +656,7 @@ def _fit_batch(
 ) -> None:
     """Fit every patch (:func:`_lm_fit_one`); ``params`` (N, 11) holds the start and receives the result.
 
-    ``noise`` (N, 2) and ``censor`` (N, 2) per patch; ``fit_out`` (N, 8) receives
+    ``noise`` (N, 2) and ``censor`` (N, 2) per patch, ``half_q`` for all (:func:`_normal_equations`); ``fit_out`` (N, 8) receives
     ``(chi2, SSR, n_used, sum r^2, sum I r^2, sum I, sum I^2, n)``; ``cov_xy`` (N, 2, 2) the (cx, cy) block of
     ``H^-1`` (unscaled).
     """
@@ -620,7 +672,7 @@ def _fit_batch(
         p = params[c]
         if cold[c]:
             _cold_start(patch, ox, oy, p[0], p[1], p)
-        status, chi2, ssr, npix, evals = _lm_fit_one(patch, ox, oy, p, max_iter, noise[c], censor[c], ws, W)
+        status, chi2, ssr, npix, evals = _lm_fit_one(patch, ox, oy, p, max_iter, noise[c], censor[c], half_q, ws, W)
         # covariance of (cx, cy): columns 0 and 1 of H^-1
         H = ws[0:n]
         L = ws[3 * n : 4 * n]
@@ -775,6 +827,7 @@ def fit_xcorner_patches(
     noise_model: F64 | tuple[float, float] | None = None,
     censor_dn: F64 | tuple[float, float] | None = None,
     min_contrast_dn: float = MIN_CONTRAST_DN,
+    quantum_dn: float | None = None,
 ) -> CornerFit:
     """Fit the corner model to pre-cut windows (the batched core of :func:`fit_xcorners`).
 
@@ -791,8 +844,12 @@ def fit_xcorner_patches(
         ``var = read + gain * I``, (2,) or (N, 2); the fit is then weighted by ``1 / var`` (maximum likelihood
         under level-dependent noise). None: unweighted (constant variance). See :func:`noise_model_from_fit`.
     censor_dn : ``(lo, hi)``, (2,) or (N, 2): pixels ``<= lo`` or ``>= hi`` are clipped (black or saturated) and
-        left out of the fit. None: ``(-inf, inf)``. See :func:`censor_levels`.
+        censored. None: ``(-inf, inf)``. See :func:`censor_levels`.
     min_contrast_dn : a fitted contrast ``2|a|`` below this is no corner (scale it with the bit depth).
+    quantum_dn : the data's quantisation step (1 for integer images, 0 for float ones). Given, and with a
+        ``noise_model``, clipped pixels enter the fit by their censored likelihood (maximum likelihood for clipped
+        data: :func:`_normal_equations`); else, or without a noise model (the noise level unknown), they are left
+        out.
 
     Returns
     -------
@@ -826,6 +883,7 @@ def fit_xcorner_patches(
         int(max_iter),
         np.ascontiguousarray(noise[idx]),
         np.ascontiguousarray(censor[idx]),
+        0.5 * float(quantum_dn) if (quantum_dn is not None and noise_model is not None) else -1.0,
         cov,
         stats,
         iters,
@@ -856,6 +914,11 @@ def noise_model_from_fit(fit: CornerFit, *, min_read_var_dn2: float = 1e-12) -> 
     gain = max(gain, 0.0)
     read = max(mr2 - gain * mI, min_read_var_dn2, 0.01 * mr2)
     return (read, gain)
+
+
+def quantum_of(dtype: np.dtype | type) -> float:
+    """Quantisation step of an image type in its own units: 1 for integers, 0 for floats (not quantised)."""
+    return 1.0 if np.issubdtype(np.dtype(dtype), np.integer) else 0.0
 
 
 def full_scale_dn(dtype: np.dtype | type, max_value: float) -> float:
@@ -923,6 +986,7 @@ def fit_xcorners(
     origin_xy_px: tuple[int, int] = (0, 0),
     noise_model: tuple[float, float] | str | None = None,
     full_scale: float | None = None,
+    quantum_dn: float | str | None = "auto",
 ) -> CornerFit:
     """Localise N X-corners to sub-pixel accuracy by a batched ML fit of the blurred-corner model.
 
@@ -938,7 +1002,9 @@ def fit_xcorners(
     noise_model : ``(read variance, shot-noise gain)`` for a weighted fit, ``"auto"`` to estimate it from a
         first unweighted fit (:func:`noise_model_from_fit`) and refit weighted, or None (unweighted).
     full_scale : the image's full scale (:func:`full_scale_dn`); from its dtype and values when None. Sets the
-        contrast floor (``MIN_CONTRAST_DN`` at 8 bits, scaled) and the clipped levels left out of the fit.
+        contrast floor (``MIN_CONTRAST_DN`` at 8 bits, scaled) and the clipping levels.
+    quantum_dn : quantisation step for the censored likelihood of clipped pixels (:func:`fit_xcorner_patches`);
+        ``"auto"``: from the dtype (:func:`quantum_of`); None: clipped pixels are left out.
 
     Returns
     -------
@@ -966,7 +1032,11 @@ def fit_xcorners(
     patches, valid = _cut_patches(img, origins, size, (int(origin_xy_px[0]), int(origin_xy_px[1])))
     valid &= finite
     fs = image_full_scale_dn(img) if full_scale is None else float(full_scale)
-    kw = dict(censor_dn=(0.0, fs), min_contrast_dn=MIN_CONTRAST_DN * fs / 255.0)
+    kw = dict(
+        censor_dn=(0.0, fs),
+        min_contrast_dn=MIN_CONTRAST_DN * fs / 255.0,
+        quantum_dn=quantum_of(img.dtype) if quantum_dn == "auto" else quantum_dn,
+    )
     weights = None if isinstance(noise_model, str) else noise_model
     fit = fit_xcorner_patches(
         patches, origins, guesses, init=init, max_iter=max_iter, valid=valid, noise_model=weights, **kw
