@@ -10,7 +10,7 @@ from __future__ import annotations
 import importlib
 import time
 
-KERNELS = ("bridgecam.detect.xcorner", "bridgecam.sim.render")
+KERNELS = ("bridgecam.detect.xcorner", "bridgecam.compensate.posekernel", "bridgecam.sim.render")
 
 
 def main() -> int:

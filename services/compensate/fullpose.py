@@ -33,6 +33,13 @@ in normal cases) so that an exactly degenerate configuration still has a finite 
 pose covariance then reports the weak direction honestly and the condition number of the column-scaled
 whitened Jacobian is returned with each pose (``PoseEstimate.condition``). References at nearly the same
 depth make ``t_x``/``rot_y`` and ``t_y``/``rot_x`` inseparable: check with :func:`depth_spread_ratio`.
+
+Implementation
+--------------
+:func:`estimate_pose` and :func:`solve_target_displacement` run as compiled kernels
+(:mod:`bridgecam.compensate.posekernel`: the same projection, Jacobians, normal equations and tests in scalar
+loops; on these 8-equation problems numpy's per-call overhead cost ~0.4-1 ms per solve, the kernels ~15-50 us).
+:func:`pose_jacobian` is the numpy formulation of the pose Jacobian, kept for checks.
 """
 
 from __future__ import annotations
@@ -47,10 +54,14 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 from scipy.stats import chi2 as _chi2
 
+from bridgecam.compensate import posekernel
 from bridgecam.compensate.scale import back_project_corners_m
 from bridgecam.schemas.camera import CameraModel
 
 F64 = NDArray[np.float64]
+_EYE = np.eye(3)
+_ZERO = np.zeros(3)
+_ZERO66 = np.zeros((6, 6))  # read by the kernels only
 
 DEFAULT_SIGMA_PX = 0.05
 """Corner standard uncertainty used when an observation carries none (NaN)."""
@@ -64,8 +75,6 @@ HELD_COMPONENTS = (ROLL, TZ)
 """The pose components a two-reference unit observes only weakly; each is held at 0 unless the data show it."""
 OUTLIER_P = 1e-6
 """Tail probability of the chi-square residual test of a pose (consistency of the references)."""
-_STEP_FLOOR = 64.0 * float(np.finfo(np.float64).eps)
-"""Floating-point floor of a whitened Gauss-Newton update, per unit of the largest whitened column norm."""
 
 
 def clean_sigma_px(sigma_xy_px: F64, default_px: float = DEFAULT_SIGMA_PX, floor_px: float = SIGMA_FLOOR_PX) -> F64:
@@ -226,78 +235,30 @@ def estimate_pose(
     -------
     PoseEstimate
     """
-    pts = np.asarray(points_world_m, dtype=np.float64).reshape(-1, 3)
-    obs = np.asarray(obs_xy_px, dtype=np.float64).reshape(-1, 2)
-    wsq = 1.0 / np.asarray(sigma_xy_px, dtype=np.float64).reshape(-1, 2)
-    free = np.array([k not in held for k in range(6)])
-    R, t = _hold(np.eye(3) if R0 is None else np.array(R0, dtype=np.float64), t0, free)
-    prior_w2 = (np.array([1.0 / prior_sigma_rad] * 3 + [1.0 / prior_sigma_m] * 3) ** 2)[free]
-    eye = np.eye(int(free.sum()))
-    converged = False
-    n_iter = 0
-    proj, jac = pose_jacobian(camera, R, t, pts)
-    for _ in range(max_iter):
-        r = ((obs - proj) * wsq).reshape(-1)
-        A = (jac * wsq[:, :, None]).reshape(-1, 6)[:, free]
-        x_now = np.concatenate([rotvec_from_rotation(R), t])[free]
-        # least squares on [A; diag(prior_w)] x = [r; -prior_w x_now], columns scaled to unit norm
-        AtA = A.T @ A
-        col = np.sqrt(np.diagonal(AtA) + prior_w2)
-        N = (AtA + eye * prior_w2) / (col[:, None] * col[None, :])
-        g = (A.T @ r - prior_w2 * x_now) / col
-        step_w = np.linalg.solve(N, g)
-        step = np.zeros(6)
-        step[free] = step_w / col
-        R = rotation_from_rotvec(step[:3]) @ R
-        t = t + step[3:]
-        if not free.all():
-            R, t = _hold(R, t, free)
-        n_iter += 1
-        proj, jac = pose_jacobian(camera, R, t, pts)
-        if np.max(np.abs(step_w)) < max(tol, _STEP_FLOOR * float(col.max())):
-            converged = True
-            break
-    res = (obs - proj) * wsq
-    A = (jac * wsq[:, :, None]).reshape(-1, 6)[:, free]
-    AtA = A.T @ A
-    info = AtA + np.diag(prior_w2)
-    col = np.sqrt(np.diagonal(AtA)) + 1e-300
-    sv = np.linalg.svd(A / col, compute_uv=False)
-    cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
-    chi2 = float(np.sum(res**2))
-    cov = np.zeros((6, 6))
-    cov[np.ix_(free, free)] = np.linalg.inv(info)
+    arg = posekernel.as_arg
+    pts = arg(points_world_m, (-1, 3))
+    obs = arg(obs_xy_px, (-1, 2))
+    wsq = 1.0 / arg(sigma_xy_px, (-1, 2))
+    free, prior_w2, n_free = posekernel.pose_model(tuple(held), float(prior_sigma_rad), float(prior_sigma_m))
+    R0 = _EYE if R0 is None else arg(R0, (3, 3))
+    t0 = _ZERO if t0 is None else arg(t0, (3,))
+    R, t, cov, rms, chi2, cond, converged, n_iter, status = posekernel.estimate_pose(
+        posekernel.camera_constants(camera), pts, obs, wsq, R0, t0, free, prior_w2, int(max_iter), float(tol)
+    )
+    if status == posekernel.SINGULAR:
+        raise np.linalg.LinAlgError("Singular matrix")
     return PoseEstimate(
         R_cam_from_world=R,
         t_cam_m=t,
         cov=cov,
-        rms_px=float(np.sqrt(np.mean((obs - proj) ** 2)) * np.sqrt(2.0)),
-        chi2=chi2,
-        dof=int(obs.size - int(free.sum())),
-        condition=cond,
-        converged=converged,
-        n_iter=n_iter,
+        rms_px=float(rms),
+        chi2=float(chi2),
+        dof=int(obs.size - n_free),
+        condition=float(cond),
+        converged=bool(converged),
+        n_iter=int(n_iter),
         held=tuple(held),
     )
-
-
-def _hold(R: F64, t: F64 | None, free: NDArray[np.bool_]) -> tuple[F64, F64]:
-    """Project a pose onto the model: the held components of ``rotvec(R)`` and of the camera centre set to 0.
-
-    A held translation is one of the camera centre ``C = -R^T t`` (the camera does not move along that axis of
-    the datum frame), not of ``t``, which also moves when the camera only rotates.
-    """
-    t = np.zeros(3) if t is None else np.array(t, dtype=np.float64)
-    if free.all():
-        return R, t
-    w = rotvec_from_rotation(R)
-    w[~free[:3]] = 0.0
-    R = rotation_from_rotvec(w)
-    if not free[3:].all():
-        C = -R.T @ t
-        C[~free[3:]] = 0.0
-        t = -R @ C
-    return R, t
 
 
 def estimate_pose_robust(
@@ -398,60 +359,33 @@ def solve_target_displacement(
     d_m : (n, 3) float, metres (d_z = NaN when ``out_of_plane`` is False).
     cov_m2 : (n, 3, 3) float, m^2 (NaN row/column for a held d_z).
     """
-    P = np.asarray(points_m, dtype=np.float64)
+    arg = posekernel.as_arg
+    P = arg(points_m, (-1, 2, 3))
     n = P.shape[0]
-    obs = np.asarray(obs_xy_px, dtype=np.float64).reshape(n, 4)
-    w = 1.0 / np.asarray(sigma_xy_px, dtype=np.float64).reshape(n, 4)
+    obs = arg(obs_xy_px, (n, 4))
+    w = 1.0 / arg(sigma_xy_px, (n, 4))
     fixed = dz_fixed_m is not None
     k = 3 if (out_of_plane and not fixed) else 2
-    d = np.zeros((n, 3))
-    if fixed:
-        d[:, 2] = np.asarray(dz_fixed_m, dtype=np.float64)
-    Rt = R.T
-
-    def linearise(d: F64) -> tuple[F64, F64, F64]:
-        rx = (P + d[:, None, :]).reshape(-1, 3) @ Rt
-        proj, jp = camera.project_with_jacobian(rx + t)
-        return proj.reshape(n, 4), jp, rx
-
-    proj, jp, rx = linearise(d)
-    for _ in range(n_iter):
-        jd = (jp @ R).reshape(n, 4, 3)
-        Aw = jd[:, :, :k] * w[:, :, None]
-        AwT = Aw.transpose(0, 2, 1)
-        rw = (obs - proj) * w
-        step = np.linalg.solve(AwT @ Aw, AwT @ rw[:, :, None])[:, :, 0]
-        d[:, :k] += step
-        small = bool(np.max(np.abs(step)) < 1e-13)
-        if small:
-            # the Jacobian moves by ~1e-13 m / depth: keep the one at the previous iterate
-            break
-        proj, jp, rx = linearise(d)
-    else:
-        small = False
-    if not small:
-        jd = (jp @ R).reshape(n, 4, 3)
-    Aw = jd[:, :, :k] * w[:, :, None]
-    AwT = Aw.transpose(0, 2, 1)
-    Ninv = np.linalg.inv(AwT @ Aw)
-    cov_k = Ninv.copy()
-    if pose_cov is not None:
-        jpose = _pose_jacobian_from(jp, rx).reshape(n, 4, 6)
-        # A = Ninv J_d^T W ; sensitivity of d to the pose = -A J_pose
-        S = Ninv @ (AwT * w[:, None, :]) @ jpose
-        cov_k = cov_k + S @ np.asarray(pose_cov, dtype=np.float64) @ S.transpose(0, 2, 1)
-    cov = np.full((n, 3, 3), np.nan)
-    cov[:, :k, :k] = cov_k
-    if fixed:
-        if dz_var_m2 is not None:
-            jz = jd[:, :, 2] * w
-            sens = -(Ninv @ (AwT @ jz[:, :, None]))[:, :, 0]  # d(d_xy)/d(d_z)
-            cov[:, :2, :2] += (
-                sens[:, :, None] * sens[:, None, :] * np.asarray(dz_var_m2, dtype=np.float64)[:, None, None]
-            )
-            cov[:, 2, 2] = dz_var_m2
-        return d, cov
-    if not out_of_plane:
+    none = np.zeros(n)
+    d, cov, status = posekernel.solve_targets(
+        posekernel.camera_constants(camera),
+        arg(R, (3, 3)),
+        arg(t, (3,)),
+        P,
+        obs,
+        w,
+        _ZERO66 if pose_cov is None else arg(pose_cov, (6, 6)),
+        pose_cov is not None,
+        k,
+        int(n_iter),
+        fixed,
+        arg(dz_fixed_m, (n,)) if fixed else none,
+        dz_var_m2 is not None,
+        none if dz_var_m2 is None else arg(dz_var_m2, (n,)),
+    )
+    if status == posekernel.SINGULAR:
+        raise np.linalg.LinAlgError("Singular matrix")
+    if not out_of_plane and not fixed:
         d[:, 2] = np.nan
     return d, cov
 

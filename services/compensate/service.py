@@ -15,6 +15,7 @@ import argparse
 import json
 import logging
 import threading
+import time
 from collections import deque
 from typing import Any
 
@@ -28,6 +29,7 @@ from bridgecam.compensate.compensator import Compensator, CompensatorSettings
 from bridgecam.compensate.datum import DatumError
 from bridgecam.compensate.datumstate import SEVERITY as DATUM_SEVERITY
 from bridgecam.compensate.datumstate import DatumState, start_compensator, state_path
+from bridgecam.compensate.posekernel import warm_up
 from bridgecam.compensate.resume import ProgressFile, Resume, progress_path, recover, store_fetch
 from bridgecam.schemas import messages
 from bridgecam.schemas.keys import Keys
@@ -125,6 +127,11 @@ def run(args: argparse.Namespace) -> int:
     if site is None:
         return EXIT_CONFIG
     bridge, camera = site.bridge, site.camera.id
+    # readiness means able to keep up: load (or, without numba's cache, compile) the full-pose kernels before the
+    # liveliness token says "ready", so that no frame waits on the compiler
+    t0 = time.monotonic()
+    warm_up()
+    log.info("pose kernels ready in %.1f s", time.monotonic() - t0)
     path = state_path(args.state_dir, bridge, camera)
     comp, plan, start_events = start_compensator(CompensatorSettings.from_site(site), path)
     state = DatumState(comp, path, plan)
