@@ -416,3 +416,23 @@ def test_a_compensator_after_warm_up_needs_no_new_compilation(out_of_plane) -> N
     fullpose.solve_target_displacement(comp.camera, R_f, est.t_cam_m, P, c, np.full((2, 2, 2), 0.02))
     assert records >= 4 * 7
     assert [len(k.signatures) for k in kernels] == before
+
+
+def test_paper_two_reference_path_equals_the_per_axis_line_exactly() -> None:
+    """``apply_paper`` with two references solves both axes in one array operation: bit for bit the per-axis
+    line through the two references that it replaced."""
+    from bridgecam.compensate import paper
+
+    rng = np.random.default_rng(8)
+    for trial in range(50):
+        n = 3 + trial % 4
+        op = paper.paper_operator(rng.uniform(0.5, 2.0, n), rng.uniform(0.9, 1.1, (n, 2)), [0, n - 1], 0.0)
+        M = rng.normal(0.0, 3.0, (1 + trial % 3, n, 2))
+        m, k, delta = paper.apply_paper(op, M)
+        for ax in range(2):
+            qa, qb = op.q[0, ax], op.q[n - 1, ax]
+            k_ax = (M[:, n - 1, ax] - M[:, 0, ax]) / (qb - qa)
+            d_ax = M[:, 0, ax] - qa * k_ax
+            np.testing.assert_array_equal(k[:, ax], k_ax)
+            np.testing.assert_array_equal(delta[:, ax], d_ax)
+            np.testing.assert_array_equal(m[..., ax], M[..., ax] - d_ax[:, None] - op.q[None, :, ax] * k_ax[:, None])

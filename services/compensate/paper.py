@@ -213,16 +213,14 @@ def apply_paper(op: PaperOperator, M_mm: F64) -> tuple[F64, F64, F64]:
         M = M[None]
     q, refs = op.q, op.refs
     n_frames = M.shape[0]
-    k = np.empty((n_frames, 2))
-    delta = np.empty((n_frames, 2))
-    for ax in range(2):
-        qr = q[refs, ax]
-        if len(refs) == 2:
-            a, b = 0, 1
-            dq = qr[b] - qr[a]
-            k[:, ax] = (M[:, refs[b], ax] - M[:, refs[a], ax]) / dq
-            delta[:, ax] = M[:, refs[a], ax] - qr[a] * k[:, ax]
-        else:
+    if len(refs) == 2:  # both axes at once: the line through the two references (the same operations per axis)
+        ra, rb = refs[0], refs[1]
+        k = (M[:, rb, :] - M[:, ra, :]) / (q[rb] - q[ra])
+        delta = M[:, ra, :] - q[ra] * k
+    else:
+        k = np.empty((n_frames, 2))
+        delta = np.empty((n_frames, 2))
+        for ax in range(2):
             coef = M[:, refs, ax] @ op.pinv[ax].T  # (F, 2)
             delta[:, ax], k[:, ax] = coef[:, 0], coef[:, 1]
     m = M - delta[:, None, :] - q[None, :, :] * k[:, None, :]
