@@ -436,3 +436,26 @@ def test_paper_two_reference_path_equals_the_per_axis_line_exactly() -> None:
             np.testing.assert_array_equal(k[:, ax], k_ax)
             np.testing.assert_array_equal(delta[:, ax], d_ax)
             np.testing.assert_array_equal(m[..., ax], M[..., ax] - d_ax[:, None] - op.q[None, :, ax] * k_ax[:, None])
+
+
+def test_a_nan_corner_fails_like_numpy() -> None:
+    """A NaN corner: the pose raises ``LinAlgError`` as numpy's SVD did (never "converged" on NaN); in the target
+    solve only that target comes out NaN, the others as before."""
+    cam = _camera("tilt")
+    rng = np.random.default_rng(12)
+    P, obs, sig = _scene(rng, cam, 4, False)
+    bad = obs.copy()
+    bad[1, 0, 1] = np.nan
+    args = (cam, P[:2].reshape(-1, 3), bad[:2].reshape(-1, 2), sig[:2].reshape(-1, 2))
+    with pytest.raises(np.linalg.LinAlgError):
+        _reference_estimate_pose(*args)
+    with pytest.raises(np.linalg.LinAlgError):
+        fullpose.estimate_pose(*args)
+    est = _reference_estimate_pose(cam, P[:2].reshape(-1, 3), obs[:2].reshape(-1, 2), sig[:2].reshape(-1, 2))
+    R, t = est.R_cam_from_world, est.t_cam_m
+    d, cov = fullpose.solve_target_displacement(cam, R, t, P, bad, sig, est.cov)
+    d_ref, cov_ref = _reference_solve_target_displacement(cam, R, t, P, bad, sig, est.cov)
+    assert np.isnan(d[1]).all() and np.isnan(d_ref[1]).all()
+    keep = [0, 2, 3]
+    _assert_rel(d[keep], d_ref[keep], "d", 8.0 * _EPS * float(np.max(P[..., 2])))
+    _assert_cov(cov[keep], cov_ref[keep], "cov", max(RTOL, _EPS * est.condition**2))

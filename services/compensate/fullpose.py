@@ -245,6 +245,8 @@ def estimate_pose(
     R, t, cov, rms, chi2, cond, converged, n_iter, status = posekernel.estimate_pose(
         posekernel.camera_constants(camera), pts, obs, wsq, R0, t0, free, prior_w2, int(max_iter), float(tol)
     )
+    if status == posekernel.NOT_FINITE:
+        raise np.linalg.LinAlgError("SVD did not converge")
     if status == posekernel.SINGULAR:
         raise np.linalg.LinAlgError("Singular matrix")
     return PoseEstimate(

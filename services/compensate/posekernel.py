@@ -5,9 +5,13 @@ are 8-point problems: numpy's per-call overhead, not arithmetic, cost about 1 ms
 the same algorithm in scalar loops: the same projection and analytic Jacobian as
 :meth:`bridgecam.schemas.camera.CameraModel.project_with_jacobian` (normalisation, lens distortion, the tilt
 ``h = T (x_d, y_d, 1)``, ``u = f_x h_0 / h_2 + c_x``), the same column-scaled normal equations with the zero-motion
-prior, the same update, hold, convergence test and output statistics. Only the rounding order differs (sums in
-loops, small LU solves), so the results agree with the numpy formulation to ~1e-12 relative
-(``tests/test_compensate_fast.py``).
+prior, the same update, hold, convergence test and output statistics. Only the rounding differs (sums in loops,
+small LU solves, one-sided Jacobi for the condition number), so the results agree with the numpy formulation to
+1e-9 relative, typically 1e-12, or to the rounding floor of an ill-conditioned quantity (``eps * condition^2``
+for covariances at far range, where the numpy formulation moves as much when its points are reordered); the
+iteration count may differ by one where the update sits at the convergence test's floor
+(``tests/test_compensate_fast.py``). Failures are numpy's: an exactly singular normal matrix, or a NaN/inf in the
+final pose Jacobian, return a status that the callers raise as ``numpy.linalg.LinAlgError``.
 
 The kernels are compiled into numba's on-disk cache by :func:`warm_up` (``deploy/precompile.py`` runs it after
 install; the compensate service calls it before it declares itself ready), so no frame waits on the compiler.
@@ -33,6 +37,8 @@ STEP_FLOOR = 64.0 * float(np.finfo(np.float64).eps)
 """Floating-point floor of a whitened Gauss-Newton update (the same as ``fullpose._STEP_FLOOR``)."""
 SINGULAR = 1
 """Kernel status: a normal matrix had an exactly zero pivot (numpy raises ``LinAlgError`` there)."""
+NOT_FINITE = 2
+"""Kernel status: the final pose Jacobian holds NaN or inf (numpy's SVD raises ``LinAlgError`` there)."""
 
 _JIT = {"cache": True, "fastmath": False, "error_model": "numpy", "nogil": True}
 
@@ -436,7 +442,9 @@ def estimate_pose(
             step[k] = 0.0
         for a in range(nf):
             step[fi[a]] = g[a] / colv[a]
-            smax = max(smax, abs(g[a]))
+            v = abs(g[a])
+            if not v <= smax:  # NaN propagates (np.max): a NaN update never passes the convergence test
+                smax = v
         _rotation_from_rotvec(step[0], step[1], step[2], dR)
         for i in range(3):
             for j in range(3):
@@ -470,13 +478,19 @@ def estimate_pose(
         cs = math.sqrt(info[a, a]) + 1e-300
         for i in range(2 * m):
             As[i, a] = A[i, a] / cs
-    smax, smin = _singular_value_range(As)
-    cond = smax / smin if smin > 0 else np.inf
+    for i in range(2 * m):
+        for a in range(nf):
+            if not As[i, a] - As[i, a] == 0.0:
+                status = NOT_FINITE
+    cond = np.nan
+    if status != NOT_FINITE:
+        smax, smin = _singular_value_range(As)
+        cond = smax / smin if smin > 0 else np.inf
     for a in range(nf):
         info[a, a] += pw2[a]
     inv = np.empty((nf, nf))
     cov = np.zeros((6, 6))
-    if not _lu_inverse(info, nf, inv):
+    if not _lu_inverse(info, nf, inv) and status == 0:
         status = SINGULAR
     for a in range(nf):
         for b in range(nf):
@@ -573,7 +587,9 @@ def solve_targets(
                 b[:k] = np.nan
             for a in range(k):
                 steps[i, a] = b[a]
-                smax = max(smax, abs(b[a]))
+                v = abs(b[a])
+                if not v <= smax:  # NaN propagates, as np.max's
+                    smax = v
         for i in range(n):
             for a in range(k):
                 d[i, a] += steps[i, a]
