@@ -17,6 +17,12 @@ Pure rerun-sdk 0.41 (no Zenoh; ``service.py`` feeds it from the bus). Rerun is a
   ``max_pending_rows`` in total); serving sinks keep at most ``server_memory_limit`` for late viewers.
   Known limit: a ``grpc:`` sink whose server is unreachable buffers inside rerun without bound
   (rerun#11519); :meth:`ViewRecorder.flush` waits at most ``flush_timeout_s``.
+- an ``rrd`` file gets a footer (a manifest of every chunk, which ``rerun rrd verify`` and
+  ``rr.chunk.RrdReader.store`` need), and rerun keeps each chunk's manifest entry in memory until the file is
+  closed: ~4 KB per chunk, the view's whole growth on a long run (issue 9, ``bench/view_memory.py``: the
+  same run without the footer stays flat, and the Python heap is flat either way). So the recorder closes
+  its file every ``rrd_segment_chunks`` chunks and goes on in the next segment (``view.rrd``, ``view.1.rrd``,
+  …), each a whole recording with its static data and blueprint, which bounds that memory.
 
 Pixel convention: bridgecam pixel centres are integers; rerun puts pixel ``i``'s centre at ``i + 0.5``.
 A full-frame corner ``x_px`` is therefore drawn at ``(x_px + 0.5) * scale`` in thumbnail space (``scale`` =
@@ -32,7 +38,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Self
@@ -48,6 +54,7 @@ from bridgecam.view.paths import QUALITY_FIELDS, CameraPaths
 
 __all__ = [
     "CHOSEN_METHOD_KEYS",
+    "DEFAULT_RRD_SEGMENT_CHUNKS",
     "SinkSpec",
     "ViewInputError",
     "ViewRecorder",
@@ -55,6 +62,7 @@ __all__ = [
     "chosen_method",
     "parse_sink",
     "quality_of",
+    "segment_path",
 ]
 
 log = logging.getLogger(__name__)
@@ -91,6 +99,8 @@ _QUALITY_RGB: dict[str, tuple[tuple[int, int, int], tuple[int, int, int]]] = {
     "residual_dn": ((214, 39, 40), (255, 152, 150)),
 }
 CHOSEN_METHOD_KEYS = ("chosen_method", "chosen_model")
+DEFAULT_RRD_SEGMENT_CHUNKS = 10_000
+"""Chunks per ``rrd`` segment (see :class:`ViewRecorder`); rerun keeps ~3.7 KB per chunk until the file closes."""
 """Per-record fields that name the method chosen for a displacement record, looked up before ``method``."""
 _EVENT_RGB = {"alarm": (230, 40, 40), "error": (230, 40, 40), "warning": (240, 170, 0)}
 
@@ -184,15 +194,15 @@ class _SeriesBuffer:
         assert self._first_monotonic is not None
         return time.monotonic() - self._first_monotonic >= self.max_latency_s
 
-    def drain(self, rec: rr.RecordingStream) -> int:
-        """Send everything buffered; return the number of rows sent."""
+    def drain(self, send_columns: Callable[..., None]) -> int:
+        """Send everything buffered (one ``send_columns`` call per series); return the number of rows sent."""
         sent = 0
         for path, seqs in self._seq.items():
             if not seqs:
                 continue
             seq_arr = np.asarray(seqs, dtype=np.int64)
             ts_arr = np.asarray(self._t_ns[path], dtype=np.int64).astype("datetime64[ns]")
-            rec.send_columns(
+            send_columns(
                 path,
                 indexes=[
                     rr.TimeColumn(paths.TIMELINE_FRAME, sequence=seq_arr),
@@ -207,6 +217,31 @@ class _SeriesBuffer:
         self.pending_rows = 0
         self._first_monotonic = None
         return sent
+
+
+def segment_path(path: str, k: int) -> str:
+    """The ``k``-th file of an ``rrd:PATH`` sink: PATH itself for 0, then ``<stem>.<k><suffix>`` beside it
+    (``view.rrd``, ``view.1.rrd``, ``view.2.rrd``, …; every segment holds the same recording id, so the viewer
+    opened on all of them shows one recording)."""
+    if k == 0:
+        return path
+    p = Path(path)
+    return str(p.with_name(f"{p.stem}.{k}{p.suffix}"))
+
+
+def _stale_segments(path: str) -> list[Path]:
+    """Segment files ``<stem>.<k><suffix>`` (k >= 1) of an earlier run beside ``path``."""
+    p = Path(path)
+    if not p.parent.is_dir():
+        return []
+    out = []
+    for f in p.parent.iterdir():
+        name = f.name
+        if name.startswith(f"{p.stem}.") and name.endswith(p.suffix) and f.is_file():
+            middle = name[len(p.stem) + 1 : len(name) - len(p.suffix)]
+            if middle.isdigit() and int(middle) >= 1:
+                out.append(f)
+    return out
 
 
 def chosen_method(row: Mapping[str, object]) -> str:
@@ -230,8 +265,10 @@ class _Camera:
         units: Sequence[str] | None,
         method: str | None,
         half_window_px: int | None,
+        site_info: Mapping[str, str] | None = None,
     ) -> None:
         self.paths = CameraPaths(bridge, camera)
+        self.site_info = dict(site_info or {})
         self.bridge, self.camera = bridge, camera
         self.targets = [(str(t), str(r)) for t, r in targets]
         self.units = list(units or [])
@@ -310,6 +347,13 @@ class ViewRecorder:
     half_window_px
         The site's ``detect.half_window_px`` (corner-fit window half-size) when configured; None: detect's
         automatic size from the corner spacing (:func:`bridgecam.view.crops.corner_half_window_px`).
+    rrd_segment_chunks
+        ``rrd`` only: after this many calls into rerun (``log`` / ``send_columns``, each at most one chunk) the
+        file is closed (rerun writes its footer) and the recording goes on in the next segment,
+        ``<stem>.1<suffix>``, ``<stem>.2<suffix>``, … beside it (:func:`segment_path`), with the static data and
+        the blueprint sent again, so each segment is a whole recording that ``rerun rrd verify`` accepts. This
+        bounds the footer's per-chunk metadata that rerun keeps in memory until a file is closed (see the
+        module docstring). None or 0: one file, whose memory grows with every chunk logged.
 
     Raises
     ------
@@ -340,6 +384,7 @@ class ViewRecorder:
         site_info: Mapping[str, str] | None = None,
         recording_id: str | None = None,
         half_window_px: int | None = None,
+        rrd_segment_chunks: int | None = DEFAULT_RRD_SEGMENT_CHUNKS,
     ) -> None:
         self.spec = parse_sink(sink)
         to_file = self.spec.kind == "rrd"
@@ -358,16 +403,22 @@ class ViewRecorder:
         self.uri: str | None = None  # gRPC URL of a served sink (web, serve, spawn), for logs and tests
         self.rows_sent = 0
         self.crops_logged = 0
+        self.chunks = 0  # calls into rerun in the current rrd segment (an upper bound on its chunks)
+        self.chunks_total = 0
+        self.segments: list[str] = []  # rrd files written, in order (the last one is open)
+        if rrd_segment_chunks is not None and rrd_segment_chunks < 0:
+            raise ValueError("rrd_segment_chunks must be >= 0 (0 or None: one file)")
+        self._segment_chunks = int(rrd_segment_chunks or 0) if to_file else 0
         if window_s == "auto":
             self._window: float | None = None if self.spec.kind == "rrd" else 120.0
         else:
             self._window = None if window_s is None else float(window_s)
-        first = _Camera(bridge, camera, targets, units, method, half_window_px)
+        first = _Camera(bridge, camera, targets, units, method, half_window_px, site_info)
         self._cams[(bridge, camera)] = first
         self.blueprint = default_blueprint([first.spec()], window_s=self._window, follow=True)
         self.rec = rr.RecordingStream(application_id, recording_id=recording_id or f"{bridge}/{camera}")
         self._open_sink(server_memory_limit, web_port, grpc_port, open_browser, viewer_memory_limit)
-        self._log_static(first, site_info or {})
+        self._log_static(first)
         log.info("rerun view %s/%s -> %s%s", bridge, camera, self.spec.kind, f" ({self.uri})" if self.uri else "")
 
     @property
@@ -395,13 +446,13 @@ class ViewRecorder:
         key = (bridge, camera)
         if key in self._cams:
             return
-        cam = _Camera(bridge, camera, targets, units, method, half_window_px)
+        cam = _Camera(bridge, camera, targets, units, method, half_window_px, site_info)
         self._cams[key] = cam
         self.blueprint = default_blueprint([c.spec() for c in self._cams.values()], window_s=self._window, follow=True)
         with self._lock:
             self._check_open()
             self.rec.send_blueprint(self.blueprint, make_active=False, make_default=True)
-        self._log_static(cam, site_info or {})
+        self._log_static(cam)
 
     def _cam(self, bridge: str | None, camera: str | None) -> _Camera:
         key = (bridge or self.bridge, camera or self.camera)
@@ -422,7 +473,10 @@ class ViewRecorder:
         spec, bp = self.spec, self.blueprint
         if spec.kind == "rrd":
             Path(spec.target).parent.mkdir(parents=True, exist_ok=True)
+            for stale in _stale_segments(spec.target):  # the sink overwrites its file, so its old segments too
+                stale.unlink()
             self.rec.save(spec.target, default_blueprint=bp)
+            self.segments.append(spec.target)
         elif spec.kind == "grpc":
             self.rec.connect_grpc(spec.target, default_blueprint=bp)
             self.uri = spec.target
@@ -445,19 +499,50 @@ class ViewRecorder:
         else:  # pragma: no cover - parse_sink rejects everything else
             raise ViewSinkError(spec.kind)
 
-    def _log_static(self, cam: _Camera, site_info: Mapping[str, str]) -> None:
+    def _log_static(self, cam: _Camera) -> None:
+        with self._lock:
+            self._log_static_locked(cam)
+
+    def _log_static_locked(self, cam: _Camera) -> None:
+        """The camera's static data: site document, annotation context, overlay and series styles."""
         lines = [f"# {cam.bridge} / {cam.camera}", ""]
-        lines += [f"- **{k}**: {v}" for k, v in site_info.items()]
+        lines += [f"- **{k}**: {v}" for k, v in cam.site_info.items()]
         lines += ["", "| target | role |", "|---|---|"] + [f"| {t} | {r} |" for t, r in cam.targets]
         p = cam.paths
-        with self._lock:
-            self.rec.log(p.site, rr.TextDocument("\n".join(lines), media_type=rr.MediaType.MARKDOWN), static=True)
-            self._log_annotations(cam)
-            self.rec.log(
-                p.corners, rr.Points2D.from_fields(radii=rr.Radius.ui_points(4.0), show_labels=True), static=True
-            )
-            for tid, _ in cam.targets:
-                self._style_target(cam, tid)
+        self._log(p.site, rr.TextDocument("\n".join(lines), media_type=rr.MediaType.MARKDOWN), static=True)
+        self._log_annotations(cam)
+        self._log(p.corners, rr.Points2D.from_fields(radii=rr.Radius.ui_points(4.0), show_labels=True), static=True)
+        for tid, _ in cam.targets:
+            self._style_target(cam, tid)
+
+    def _log(self, path: str, *components: Any, static: bool = False) -> None:
+        """``rec.log``, counted: each call is at most one chunk in the sink (caller holds the lock)."""
+        self.rec.log(path, *components, static=static)
+        self.chunks += 1
+        self.chunks_total += 1
+
+    def _send_columns(self, path: str, *, indexes: Any, columns: Any) -> None:
+        """``rec.send_columns``, counted: each call is one chunk (caller holds the lock)."""
+        self.rec.send_columns(path, indexes=indexes, columns=columns)
+        self.chunks += 1
+        self.chunks_total += 1
+
+    def _maybe_rotate(self) -> None:
+        """Go on in the next rrd segment once this one holds ``rrd_segment_chunks`` (caller holds the lock)."""
+        if not self._segment_chunks or self.chunks < self._segment_chunks:
+            return
+        self.rows_sent += self._buffer.drain(self._send_columns)  # this segment's rows end in it
+        self.rec.flush(timeout_sec=self.flush_timeout_s)
+        path = segment_path(self.spec.target, len(self.segments))
+        # the new file sink replaces the old one, which rerun closes with its footer (and frees its manifest)
+        self.rec.save(path, default_blueprint=self.blueprint)
+        self.segments.append(path)
+        self.chunks = 0
+        self._styled.clear()
+        for cam in self._cams.values():
+            cam.chosen.clear()  # each segment names the method in use from its start
+            self._log_static_locked(cam)
+        log.info("rerun view %s/%s: rrd segment %d: %s", self.bridge, self.camera, len(self.segments) - 1, path)
 
     def _style_target(self, cam: _Camera, tid: str) -> None:
         """Static styles of a target's series and crop overlay (caller holds the lock)."""
@@ -471,7 +556,7 @@ class ViewRecorder:
         for field in QUALITY_FIELDS:
             for k in (0, 1):
                 self._style(p.quality_series(tid, field, k), _QUALITY_RGB[field][k], f"{field} c{k}")
-        self.rec.log(
+        self._log(
             p.crop_fit(tid),
             rr.Points2D.from_fields(radii=rr.Radius.ui_points(5.0), show_labels=True),
             rr.LineStrips2D.from_fields(radii=rr.Radius.ui_points(1.0), colors=[cam.color(tid)]),
@@ -495,7 +580,7 @@ class ViewRecorder:
                         keypoint_connections=[(0, 1)],
                     )
                 )
-        self.rec.log(cam.paths.image, rr.AnnotationContext(classes), static=True)
+        self._log(cam.paths.image, rr.AnnotationContext(classes), static=True)
 
     def _class_id(self, cam: _Camera, target_id: str) -> int:
         """Annotation class of a target (its index); a target the site did not list gets a new class."""
@@ -512,7 +597,7 @@ class ViewRecorder:
         kwargs: dict[str, object] = {"names": name, "widths": 1.0 if thin else 2.0}
         if color is not None:
             kwargs["colors"] = [color]
-        self.rec.log(path, rr.SeriesLines(**kwargs), static=True)  # type: ignore[arg-type]
+        self._log(path, rr.SeriesLines(**kwargs), static=True)  # type: ignore[arg-type]
 
     def _set_frame_time(self, seq: int, t_capture_ns: int) -> None:
         self.rec.set_time(paths.TIMELINE_FRAME, sequence=int(seq))
@@ -520,7 +605,8 @@ class ViewRecorder:
 
     def _maybe_drain(self) -> None:
         if self._buffer.due():
-            self.rows_sent += self._buffer.drain(self.rec)
+            self.rows_sent += self._buffer.drain(self._send_columns)
+        self._maybe_rotate()
 
     def _check_open(self) -> None:
         if self._closed:
@@ -563,7 +649,7 @@ class ViewRecorder:
         with self._lock:
             self._check_open()
             self._set_frame_time(seq, t_capture_ns)
-            self.rec.log(
+            self._log(
                 cam.paths.image,
                 rr.EncodedImage(contents=data, media_type="image/jpeg"),
                 rr.AnyValues(
@@ -619,7 +705,7 @@ class ViewRecorder:
             self._set_frame_time(seq, t_capture_ns)
             # Label and colour come from the static annotation context (class = target, keypoint = L/R),
             # so a frame costs positions + two small ids per corner.
-            self.rec.log(
+            self._log(
                 cam.paths.corners,
                 rr.Points2D(
                     positions,
@@ -667,7 +753,7 @@ class ViewRecorder:
             self._check_open()
             self._style_target(cam, crop.target_id)
             self._set_frame_time(crop.seq, crop.t_capture_ns)
-            self.rec.log(base, rr.Image(px), rr.AnyValues(x0_px=int(crop.x0), y0_px=int(crop.y0), status=st))
+            self._log(base, rr.Image(px), rr.AnyValues(x0_px=int(crop.x0), y0_px=int(crop.y0), status=st))
             # the whole fit in one entity and one call (each rr.log costs ~1 ms here): corners, edge, windows
             if ov is None:
                 fit: list[object] = [
@@ -683,7 +769,7 @@ class ViewRecorder:
                     rr.LineStrips2D(list(ov.edges_xy), colors=np.array([[*rgb, 255]], dtype=np.uint8)),
                     rr.Boxes2D(mins=ov.window_mins_xy, sizes=np.full((2, 2), ov.window_size_px)),
                 ]
-            self.rec.log(cam.paths.crop_fit(crop.target_id), *fit)  # type: ignore[arg-type]
+            self._log(cam.paths.crop_fit(crop.target_id), *fit)  # type: ignore[arg-type]
             self.crops_logged += 1
             self._maybe_drain()
 
@@ -751,7 +837,7 @@ class ViewRecorder:
         cam.chosen[unit] = method
         self._set_frame_time(seq, t_capture_ns)
         text = f"{unit}: {method}" if previous is None else f"{unit}: {previous} -> {method}"
-        self.rec.log(cam.paths.method_log(unit), rr.TextLog(text, level=rr.TextLogLevel.INFO))
+        self._log(cam.paths.method_log(unit), rr.TextLog(text, level=rr.TextLogLevel.INFO))
 
     def log_motion(
         self,
@@ -820,7 +906,8 @@ class ViewRecorder:
             if seq is not None and seq >= 0:
                 self.rec.set_time(paths.TIMELINE_FRAME, sequence=int(seq))
             self.rec.set_time(paths.TIMELINE_CAPTURE, timestamp=_ts(t_ns))
-            self.rec.log(cam.paths.events, rr.TextLog(text, level=_LEVELS[sev], color=_EVENT_RGB.get(sev)))
+            self._log(cam.paths.events, rr.TextLog(text, level=_LEVELS[sev], color=_EVENT_RGB.get(sev)))
+            self._maybe_rotate()
 
     def send_series(
         self, path: str, seq: NDArray[np.int64], t_capture_ns: NDArray[np.int64], values: NDArray[Any]
@@ -834,7 +921,7 @@ class ViewRecorder:
             return 0
         with self._lock:
             self._check_open()
-            self.rec.send_columns(
+            self._send_columns(
                 path,
                 indexes=[
                     rr.TimeColumn(paths.TIMELINE_FRAME, sequence=s),
@@ -845,6 +932,7 @@ class ViewRecorder:
                 columns=rr.Scalars.columns(scalars=np.asarray(values, dtype=np.float64)),
             )
             self.rows_sent += int(s.size)
+            self._maybe_rotate()
         return int(s.size)
 
     def style_series(
@@ -879,6 +967,7 @@ class ViewRecorder:
         with self._lock:
             self._check_open()
             self._log_chosen(cam, seq, t_capture_ns, unit, method)
+            self._maybe_rotate()
 
     # ------------------------------------------------------------------ lifetime
     def flush(self) -> None:
@@ -886,7 +975,7 @@ class ViewRecorder:
         with self._lock:
             if self._closed:
                 return
-            self.rows_sent += self._buffer.drain(self.rec)
+            self.rows_sent += self._buffer.drain(self._send_columns)
             self.rec.flush(timeout_sec=self.flush_timeout_s)
 
     def close(self) -> None:

@@ -23,7 +23,7 @@ from bridgecam.common.svcargs import EXIT_CONFIG, add_service_arguments, load_si
 from bridgecam.schemas import messages
 from bridgecam.schemas.types import TargetStatus
 from bridgecam.view.crops import CropMatcher
-from bridgecam.view.recorder import ViewInputError, ViewRecorder, quality_of
+from bridgecam.view.recorder import DEFAULT_RRD_SEGMENT_CHUNKS, ViewInputError, ViewRecorder, quality_of
 from bridgecam.view.replay import ReplayError, replay_store
 
 log = logging.getLogger("bridgecam.view")
@@ -59,6 +59,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--web-port", type=int, default=None, help="port of the served web viewer (sink web)")
     p.add_argument("--grpc-port", type=int, default=None, help="port of the gRPC server (sinks web, serve)")
     p.add_argument("--memory-limit", default="256MiB", help="server memory limit of serving sinks")
+    p.add_argument(
+        "--rrd-segment-chunks",
+        type=int,
+        default=DEFAULT_RRD_SEGMENT_CHUNKS,
+        help="rrd sink: go on in PATH-stem.1.rrd, .2.rrd, ... after this many chunks, which bounds the memory "
+        f"rerun keeps for the file's footer (0: one file, growing memory; default {DEFAULT_RRD_SEGMENT_CHUNKS})",
+    )
     p.add_argument("--open-browser", action="store_true")
     p.add_argument(
         "--crops",
@@ -94,6 +101,7 @@ def _replay(args: argparse.Namespace) -> int:
             web_port=args.web_port,
             grpc_port=args.grpc_port,
             open_browser=args.open_browser,
+            rrd_segment_chunks=args.rrd_segment_chunks,
         )
     except (ReplayError, ValueError) as exc:
         print(f"view --from-store: {exc}", file=sys.stderr)
@@ -134,6 +142,7 @@ def run(args: argparse.Namespace) -> int:
         units=[u.id for u in site.units],
         method=site.compensation.method.value,
         half_window_px=site.detect.half_window_px,
+        rrd_segment_chunks=args.rrd_segment_chunks,
     )
     matcher = CropMatcher(rate_hz=args.crop_rate_hz, half_window_px=site.detect.half_window_px)
     if rec.uri:
@@ -196,5 +205,14 @@ def run(args: argparse.Namespace) -> int:
         svc.subscribe("displacements", on_disp, qos=best_effort("displacements"))
         svc.subscribe("motion", on_motion, qos=best_effort("motion"))
         svc.subscribe("events", on_event, qos=best_effort("events"))
+        svc.add_health(
+            lambda: {
+                "rows_sent": rec.rows_sent,
+                "crops_logged": rec.crops_logged,
+                "chunks": rec.chunks_total,
+                "rrd_segments": len(rec.segments),
+                "crops_pending": matcher.pending.pending,
+            }
+        )
         svc.on_stop(rec.close)
         return svc.run()
