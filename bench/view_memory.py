@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import subprocess
 import sys
@@ -315,6 +316,7 @@ def run_variant(
                 snaps: dict[str, float] = {}  # snapshot name -> bench time it was dumped
 
                 def snapshot(name: str) -> None:
+                    snaps[f"{name}_requested"] = time.monotonic() - t0
                     trace.with_suffix(f".{name}.req").touch()
                     while not trace.with_suffix(f".{name}.done").exists():
                         if view.poll() is not None:
@@ -397,7 +399,10 @@ def run_variant(
         "rss_mb_first": samples[0]["rss_mb"] if samples else None,
         "rss_mb_warm": r[0] if r else None,
         "rss_mb_end": r[-1] if r else None,
-        "rss_mb_max": max((x["rss_mb"] for x in samples), default=None),
+        # the largest before the last snapshot was asked for (taking it costs the view memory of its own)
+        "rss_mb_max": max(
+            (x["rss_mb"] for x in samples if x["t_s"] < snaps.get("last_requested", math.inf)), default=None
+        ),
         "t_warm_s": t_warm,
         "py_heap_mb_warm": py[0] if py else None,
         "py_heap_mb_end": py[-1] if py else None,

@@ -99,9 +99,10 @@ _QUALITY_RGB: dict[str, tuple[tuple[int, int, int], tuple[int, int, int]]] = {
     "residual_dn": ((214, 39, 40), (255, 152, 150)),
 }
 CHOSEN_METHOD_KEYS = ("chosen_method", "chosen_model")
-DEFAULT_RRD_SEGMENT_CHUNKS = 10_000
-"""Chunks per ``rrd`` segment (see :class:`ViewRecorder`); rerun keeps ~3.7 KB per chunk until the file closes."""
 """Per-record fields that name the method chosen for a displacement record, looked up before ``method``."""
+DEFAULT_RRD_SEGMENT_CHUNKS = 10_000
+"""Chunks per ``rrd`` segment (see :class:`ViewRecorder`); rerun keeps ~4 KB a chunk until the file closes
+(bench/view_memory.py): about 40 MB for a whole segment."""
 _EVENT_RGB = {"alarm": (230, 40, 40), "error": (230, 40, 40), "warning": (240, 170, 0)}
 
 
