@@ -18,6 +18,21 @@ Results are fetched as Arrow (``to_arrow_table()``), as an analyst pulls rows in
 Prints a table and writes ``bench/results/scale_lake.json``.
 
     .venv/bin/python bench/scale.py lake [--rows 50_000_000] [--root data/bench/lake]
+
+``cameras``: many cameras through one central compensate and one store (issue 9 item 3, detection at the piers:
+corners in). One router, one ``bridgecam compensate --sites DIR`` and one ``bridgecam store --sites DIR`` as real
+processes on TCP loopback; N generated sites (bridges ``b000``... with camera ``cam0``, the ``three-span`` scene:
+10 targets); this script plays every camera's detect (one session, one corners publisher per camera) with the
+scene's exact corners, each camera at the given rate, the cameras spread evenly over each frame period, a
+frame's capture time taken when it is sent. It reports per N: corner frames sent, displacement records expected
+(the Compensator run offline over the same frames: one code path) and committed, lost and duplicated (the Parquet
+read back with DuckDB after a clean stop of the store), the rate really sent, latency from capture time to the
+displacement received by a subscriber of this script (p50 / p99 / max), CPU seconds per second and RSS (peak
+``VmHWM``) of compensate, store and the router, and each service's start-up (spawn to every camera's token).
+Prints a table and writes ``bench/results/scale_cameras.json``.
+
+    .venv/bin/python bench/scale.py cameras [--cameras 1 10 25 50] [--fps 2] [--seconds 30]
+    .venv/bin/python bench/scale.py cameras --cameras 200 --fps 10 --seconds 20 --out scale_cameras_200.json
 """
 
 from __future__ import annotations
@@ -27,8 +42,12 @@ import datetime as dt
 import json
 import os
 import shutil
+import subprocess
+import sys
+import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -319,6 +338,280 @@ def wire(args: argparse.Namespace) -> int:
     return 0
 
 
+def _proc_status(pid: int, field: str) -> float:
+    """A /proc/<pid>/status field in MiB (``VmRSS``, ``VmHWM``), NaN when the process is gone."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith(field + ":"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return float("nan")
+
+
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process (from /proc)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return float("nan")
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _threads(pid: int) -> int:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("Threads:"):
+                return int(line.split()[1])
+    except OSError:
+        pass
+    return -1
+
+
+def _expected_rows(site: object, corners: dict[str, np.ndarray], n: int) -> set[tuple[int, str, str, str]]:
+    """(seq, target, unit, method) of every displacement record the central compensate must commit for one camera:
+    the same Compensator over the same frames, offline."""
+    from bridgecam.compensate.compensator import Compensator, CompensatorSettings
+    from bridgecam.schemas import messages
+
+    comp = Compensator(CompensatorSettings.from_site(site))  # type: ignore[arg-type]
+    out: set[tuple[int, str, str, str]] = set()
+    for seq in range(n):
+        res = comp.process(messages.observations_from_table(_corners_batch(corners, seq, 0, "x", "cam0")))
+        out |= {(d.seq, d.target_id, d.unit_id, d.method) for d in res.displacements}
+    return out
+
+
+def _corners_batch(corners: dict[str, np.ndarray], seq: int, t_ns: int, bridge: str, camera: str) -> pa.RecordBatch:
+    from bridgecam.schemas import messages
+    from bridgecam.schemas.types import FrameObservations, TargetObservation, TargetStatus
+
+    sigma = np.full((2, 2), 0.02)
+    targets = {
+        tid: TargetObservation(
+            tid, TargetStatus.OK, px[seq], sigma, np.full(2, 120.0), np.full(2, 1.2), np.full(2, 1.0)
+        )
+        for tid, px in corners.items()
+    }
+    return messages.corners_table(FrameObservations(seq, t_ns, targets), bridge, camera)
+
+
+def cameras_run(n_cams: int, fps: float, seconds: float, method: str, work: Path) -> dict[str, Any]:
+    """One run: N cameras at ``fps`` for ``seconds`` through one compensate and one store (module docstring)."""
+    import duckdb
+
+    from bridgecam.app.supervisor import spawn, terminate, wait_listening
+    from bridgecam.common.net import free_port
+    from bridgecam.common.runtime import Message, Service
+    from bridgecam.common.zconfig import zenoh_config
+    from bridgecam.schemas.keys import Keys
+    from bridgecam.sim.scenarios import get_scenario, scene_site_config
+
+    n_frames = max(1, int(round(fps * seconds)))
+    scene = get_scenario("three-span", n_frames=n_frames)
+    corners = scene.corners_series_px(range(n_frames))
+    sites_dir = work / "sites"
+    sites_dir.mkdir(parents=True)
+    bridges = [f"b{i:03d}" for i in range(n_cams)]
+    site0 = None
+    for b in bridges:
+        site = scene_site_config(scene, bridge=b, method=method)
+        site0 = site0 or site
+        (sites_dir / f"{b}.toml").write_text(site.to_toml())
+    expected = _expected_rows(site0, corners, n_frames)
+    rows_per_camera = len(expected)
+
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    env = {**os.environ, "BRIDGECAM_LOG": "WARNING"}
+    cli = [sys.executable, "-m", "bridgecam.common.cli"]
+    logs = work / "logs"
+    logs.mkdir()
+    procs: dict[str, Any] = {}
+    files = []
+
+    def start(name: str, *args: str) -> None:
+        f = open(logs / f"{name}.log", "ab")  # closed after the run
+        files.append(f)
+        procs[name] = spawn([*cli, name, *args], env=env, stdout=f, stderr=subprocess.STDOUT)
+
+    root = work / "store"
+    t_spawn = time.monotonic()
+    start("router", "--listen", ep)
+    wait_listening(ep, procs["router"])
+    conn = ["--sites", str(sites_dir), "--connect", ep]
+    start(
+        "store", *conn, "--root", str(root), "--journal", str(work / "journal"),
+        "--crop-rate-hz", "0",
+    )  # fmt: skip
+    start("compensate", *conn, "--state-dir", str(work / "compensate"))
+    pids = {k: p.pid for k, p in procs.items()}
+    keys = [Keys(b, "cam0") for b in bridges]
+    got: dict[tuple[str, int], float] = {}  # (bridge, seq) -> latency ms (first arrival)
+    lock = threading.Lock()
+    rss: dict[str, list[float]] = {k: [] for k in pids}
+    stop_poll = threading.Event()
+    startup_s: dict[str, float] = {}
+    try:
+        with Service(
+            "detect", keys, zenoh_config({"connect": [ep]}, env={}), instance="bench", health_period_s=30.0
+        ) as det:
+            with Service("watch", keys[0], zenoh_config({"connect": [ep]}, env={}), health_period_s=30.0) as watch:
+
+                def on_disp(msg: Message) -> None:
+                    now = time.time_ns()
+                    b = msg.batch
+                    bridge = str(b.column("bridge")[0].as_py())
+                    seq = int(b.column("seq")[0].as_py())
+                    t_cap = int(b.column("t_capture_ns")[0].as_py())
+                    with lock:
+                        got.setdefault((bridge, seq), (now - t_cap) / 1e6)
+
+                watch.subscribe("displacements", on_disp, key="bridgecam/*/*/displacements")
+                watcher = threading.Thread(target=watch.run, daemon=True)
+                watcher.start()
+                pubs = [det.publisher("corners", keys=k) for k in keys]
+                for name in ("store", "compensate"):
+                    for k in keys:
+                        if not det.wait_for_service(name, 900.0, keys=k):
+                            raise RuntimeError(f"{name} of {k.base} did not come up: see {logs}")
+                    startup_s[name] = time.monotonic() - t_spawn
+
+                def poll() -> None:
+                    while not stop_poll.wait(0.5):
+                        for k, pid in pids.items():
+                            rss[k].append(_proc_status(pid, "VmRSS"))
+
+                threading.Thread(target=poll, daemon=True).start()
+                cpu0 = {k: _cpu_s(pid) for k, pid in pids.items()}
+                cpu0["bench"] = time.process_time()
+                t0 = time.monotonic()
+                period = 1.0 / fps
+                late_max = 0.0
+                for seq in range(n_frames):
+                    for i, (b, pub) in enumerate(zip(bridges, pubs, strict=True)):
+                        due = t0 + seq * period + i * period / n_cams
+                        d = due - time.monotonic()
+                        if d > 0:
+                            time.sleep(d)
+                        else:
+                            late_max = max(late_max, -d)
+                        pub.put(_corners_batch(corners, seq, time.time_ns(), b, "cam0"))
+                t_sent = time.monotonic()
+                want = n_cams * n_frames
+                deadline = t_sent + max(120.0, 4 * seconds)
+                while time.monotonic() < deadline:
+                    with lock:
+                        if len(got) >= want:
+                            break
+                    time.sleep(0.1)
+                t_end = time.monotonic()
+                cpu1 = {k: _cpu_s(pid) for k, pid in pids.items()}
+                cpu1["bench"] = time.process_time()  # this script: the cameras' publishers and the watcher
+                hwm = {k: _proc_status(pid, "VmHWM") for k, pid in pids.items()}
+                threads = {k: _threads(pid) for k, pid in pids.items()}
+                watch.stop()
+                watcher.join(30.0)
+        stop_poll.set()
+        codes = {name: terminate(procs.pop(name), 300.0, name) for name in ("compensate", "store")}
+    finally:
+        stop_poll.set()
+        for name, p in list(procs.items())[::-1]:
+            terminate(p, 30.0, name)
+        for f in files:
+            f.close()
+    glob = f"{root}/stream=displacements/**/*.parquet"
+    con = duckdb.connect()
+    committed = con.sql(
+        f"select bridge, seq, target_id, unit_id, method from read_parquet('{glob}', hive_partitioning=true)"
+    ).fetchall()
+    distinct = set(committed)
+    want_rows = {(b, *e) for b in bridges for e in expected}
+    corner_rows = con.sql(
+        f"select count(*), count(distinct (bridge, seq, target_id)) from "
+        f"read_parquet('{root}/stream=corners/**/*.parquet', hive_partitioning=true)"
+    ).fetchone()
+    lat = np.array(list(got.values()))
+    per_cam: dict[str, list[float]] = {}
+    for (b, _), v in got.items():
+        per_cam.setdefault(b, []).append(v)
+    cam_p99 = [float(np.percentile(v, 99)) for v in per_cam.values()]
+    wall = t_end - t0
+    send_s = t_sent - t0
+    return {
+        "cameras": n_cams,
+        "fps": fps,
+        "seconds": seconds,
+        "method": method,
+        "targets_per_camera": len(corners),
+        "frames_sent": n_cams * n_frames,
+        "sent_frames_per_s": n_cams * n_frames / send_s if send_s > 0 else float("nan"),
+        "sender_late_max_s": late_max,
+        "displacement_records_expected": len(want_rows),
+        "displacement_records_committed": len(distinct & want_rows),
+        "displacement_rows_in_lake": len(committed),
+        "lost": len(want_rows - distinct),
+        "duplicated": len(committed) - len(distinct),
+        "unexpected": len(distinct - want_rows),
+        "committed_records_per_s": len(distinct & want_rows) / wall if wall > 0 else float("nan"),
+        "corner_rows_committed": int(corner_rows[0]) if corner_rows else 0,
+        "corner_rows_distinct": int(corner_rows[1]) if corner_rows else 0,
+        "rows_per_camera": rows_per_camera,
+        "frames_with_displacement_received": len(got),
+        "latency_p50_ms": float(np.percentile(lat, 50)) if lat.size else float("nan"),
+        "latency_p99_ms": float(np.percentile(lat, 99)) if lat.size else float("nan"),
+        "latency_max_ms": float(lat.max()) if lat.size else float("nan"),
+        "latency_p99_best_camera_ms": min(cam_p99) if cam_p99 else float("nan"),
+        "latency_p99_worst_camera_ms": max(cam_p99) if cam_p99 else float("nan"),
+        "wall_s": wall,
+        "cpu_s_per_s": {k: (cpu1[k] - cpu0[k]) / wall for k in cpu1},
+        "rss_mib_max": {k: float(np.nanmax(v)) if v else float("nan") for k, v in rss.items()},
+        "rss_mib_peak_hwm": hwm,
+        "startup_s": startup_s,
+        "threads": threads,
+        "exit_codes": codes,
+    }
+
+
+def cameras(args: argparse.Namespace) -> int:
+    import tempfile
+
+    runs = []
+    for n in args.cameras:
+        with tempfile.TemporaryDirectory(prefix=f"bridgecam-scale-{n}-") as tmp:
+            r = cameras_run(n, args.fps, args.seconds, args.method, Path(tmp))
+        runs.append(r)
+        print(
+            f"{n} cameras: {r['frames_sent']} frames sent, {r['displacement_records_committed']} of "
+            f"{r['displacement_records_expected']} records committed, lost {r['lost']}, dup {r['duplicated']}",
+            flush=True,
+        )
+    load = os.getloadavg()
+    print(
+        f"\nMany cameras through one compensate and one store process ({runs[0]['method']}, three-span: 10 targets "
+        f"per camera, {args.fps:g} fps, {args.seconds:g} s); load average {load[0]:.1f} on {os.cpu_count()} cores"
+    )
+    print(
+        f"{'cams':>4} {'sent':>6} {'sent/s':>7} {'records':>8} {'commit':>8} {'lost':>5} {'dup':>4} {'rec/s':>7}"
+        f" {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'worst cam p99':>13} {'comp CPU/s':>10} {'store CPU/s':>11}"
+        f" {'router CPU/s':>12} {'bench CPU/s':>11} {'comp MiB':>8} {'store MiB':>9} {'threads c/s':>11} {'start s':>7}"
+    )
+    for r in runs:
+        c, m = r["cpu_s_per_s"], r["rss_mib_peak_hwm"]
+        print(
+            f"{r['cameras']:4d} {r['frames_sent']:6d} {r['sent_frames_per_s']:7.1f} {r['displacement_records_expected']:8d}"
+            f" {r['displacement_records_committed']:8d} {r['lost']:5d} {r['duplicated']:4d}"
+            f" {r['committed_records_per_s']:7.0f} {r['latency_p50_ms']:8.1f} {r['latency_p99_ms']:8.1f}"
+            f" {r['latency_max_ms']:8.1f} {r['latency_p99_worst_camera_ms']:13.1f} {c['compensate']:10.2f}"
+            f" {c['store']:11.2f} {c['router']:12.2f} {c['bench']:11.2f} {m['compensate']:8.0f} {m['store']:9.0f}"
+            f" {r['threads']['compensate']:>5d}/{r['threads']['store']:<5d} {max(r['startup_s'].values()):7.1f}"
+        )
+    RESULTS.mkdir(exist_ok=True)
+    out = {"runs": runs, "cpus": os.cpu_count(), "loadavg_end": load, "note": "machine shared with other sessions"}
+    (RESULTS / args.out).write_text(json.dumps(out, indent=2))
+    return 0
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -337,6 +630,13 @@ def main() -> int:
         "--margins", type=int, nargs="+", default=[64, 24], help="widest ROI margins (roi_margin_px) to compare"
     )
     pw.set_defaults(fn=wire)
+    pc_ = sub.add_parser("cameras", help="N cameras' corners through one central compensate and one store process")
+    pc_.add_argument("--cameras", type=int, nargs="+", default=[1, 10, 25, 50])
+    pc_.add_argument("--fps", type=float, default=2.0, help="frames per second of every camera")
+    pc_.add_argument("--seconds", type=float, default=30.0, help="length of each run")
+    pc_.add_argument("--method", default="full_pose", help="the sites' compensation method (full_pose, paper)")
+    pc_.add_argument("--out", default="scale_cameras.json", help="file name under bench/results/")
+    pc_.set_defaults(fn=cameras)
     args = p.parse_args()
     return int(args.fn(args))
 

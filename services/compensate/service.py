@@ -3,6 +3,12 @@
 The numbers come from :class:`bridgecam.compensate.compensator.Compensator`, the same core
 ``bridgecam process`` runs; threshold alarms from :mod:`bridgecam.compensate.alarms`.
 
+One process serves one camera (one site file) or many (``bridgecam compensate a.toml b.toml ...`` or
+``--sites DIR``: the central side of many bridges whose detect runs at the piers). Each camera keeps all of its
+own state, as if it had a process of its own: its Compensator, datum file, progress file and resume, alarms,
+re-baseline queryable, liveliness token, health record and events on its own keys; they share the session and the
+worker thread, which takes the cameras' corners in turn (:meth:`bridgecam.common.service.Service._handle_pending`).
+
 Datum (DESIGN.md rule 15, :mod:`bridgecam.compensate.datumstate`): loaded at start from
 ``<state-dir>/datum-<bridge>-<camera>.json``; a new one is written there before its ``datum_set`` event is
 published; it changes only when ``bridgecam rebaseline`` asks, by a query on
@@ -14,7 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import threading
 from collections import deque
 from typing import Any
 
@@ -22,7 +27,7 @@ import zenoh
 
 from bridgecam.common.identity import check_identity
 from bridgecam.common.runtime import Message, Service
-from bridgecam.common.svcargs import EXIT_CONFIG, add_service_arguments, load_site_or_exit, make_service
+from bridgecam.common.svcargs import EXIT_CONFIG, add_service_arguments, load_sites_or_exit, make_service
 from bridgecam.compensate.alarms import AlarmState
 from bridgecam.compensate.compensator import Compensator, CompensatorSettings
 from bridgecam.compensate.datum import DatumError
@@ -31,6 +36,7 @@ from bridgecam.compensate.datumstate import DatumState, start_compensator, state
 from bridgecam.compensate.resume import ProgressFile, Resume, progress_path, recover, store_fetch
 from bridgecam.schemas import messages
 from bridgecam.schemas.keys import Keys
+from bridgecam.schemas.site import SiteConfig
 
 log = logging.getLogger("bridgecam.compensate")
 
@@ -53,7 +59,7 @@ def rebaseline_key(keys: Keys) -> str:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    add_service_arguments(p)
+    add_service_arguments(p, multi=True)
     p.add_argument(
         "--state-dir",
         default="data/compensate",
@@ -69,47 +75,46 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 class _Rebaseliner:
-    """Re-baseline queries: received on their own thread, answered on the service's worker."""
+    """Re-baseline queries of every camera served: received by Zenoh's callback into one queue (no work there),
+    answered on the service's worker by that camera's compensator."""
 
-    def __init__(self, svc: Service, comp: Compensator) -> None:
+    def __init__(self, svc: Service) -> None:
         self.svc = svc
-        self.comp = comp
-        self._queries: deque[Any] = deque(maxlen=64)
-        self._q = svc.session.declare_queryable(rebaseline_key(svc.keys), zenoh.handlers.FifoChannel(16))
-        threading.Thread(target=self._receive, name="rebaseline", daemon=True).start()
+        self._queries: deque[tuple[Keys, Any]] = deque(maxlen=64 * len(svc.cameras))
+        self._comps: dict[Keys, Compensator] = {}
+        self._qs: list[Any] = []
         svc.every(0.1, self.answer, "rebaseline")
 
-    def _receive(self) -> None:
-        while True:
-            try:
-                query = self._q.recv()
-            except Exception:
-                return
-            self._queries.append(query)
+    def add(self, keys: Keys, comp: Compensator) -> None:
+        self._comps[keys] = comp
+        self._qs.append(
+            self.svc.session.declare_queryable(rebaseline_key(keys), lambda q, k=keys: self._queries.append((k, q)))
+        )
 
     def answer(self) -> None:
         while self._queries:
-            query = self._queries.popleft()
+            keys, query = self._queries.popleft()
+            comp = self._comps[keys]
             try:
                 params = dict(p.split("=", 1) for p in str(query.parameters).split(";") if "=" in p)
                 units = [u for u in params.get("unit", "").split(",") if u] or None
                 by = params.get("by", "") or "?"
                 try:
-                    asked = self.comp.rebaseline(units)
+                    asked = comp.rebaseline(units)
                 except DatumError as exc:
-                    log.warning("rebaseline asked by %s refused: %s", by, exc)
+                    log.warning("%s: rebaseline asked by %s refused: %s", keys.base, by, exc)
                     query.reply_err(json.dumps({"error": str(exc)}))
                     continue
-                frames = self.comp.settings.datum_frames
+                frames = comp.settings.datum_frames
                 text = (
                     f"re-baseline of unit(s) {', '.join(asked)} asked by {by}: the new datum is the mean of the next "
                     f"{frames} frame(s) with every target OK; records stay on the old datum until then"
                 )
-                log.warning("%s", text)
+                log.warning("%s: %s", keys.base, text)
                 for u in asked:
-                    self.svc.event("rebaseline_requested", u, text, severity="info")
+                    self.svc.event("rebaseline_requested", u, text, severity="info", keys=keys)
                 answer = {"units": asked, "datum_frames": frames, "by": by, "instance": self.svc.instance}
-                query.reply(rebaseline_key(self.svc.keys), json.dumps(answer))
+                query.reply(rebaseline_key(keys), json.dumps(answer))
             except Exception as exc:
                 log.warning("rebaseline query failed: %s", exc)
                 try:
@@ -120,74 +125,120 @@ class _Rebaseliner:
                 query.drop()
 
 
-def run(args: argparse.Namespace) -> int:
-    site = load_site_or_exit(args.site)
-    if site is None:
-        return EXIT_CONFIG
-    bridge, camera = site.bridge, site.camera.id
-    path = state_path(args.state_dir, bridge, camera)
-    comp, plan, start_events = start_compensator(CompensatorSettings.from_site(site), path)
-    state = DatumState(comp, path, plan)
-    alarms = AlarmState(list(site.alarms))
-    with make_service("compensate", site, args) as svc:
-        disp_pub = svc.publisher("displacements")
-        motion_pub = svc.publisher("motion")
-        for kind, subject, text in start_events:
-            svc.event(kind, subject, text, severity=_SEVERITY.get(kind, "info"))
+class _CameraState:
+    """Everything compensate keeps for one camera: its compensator and datum, alarms, progress and resume."""
 
-        progress = ProgressFile(progress_path(args.state_dir, bridge, camera))
-        last, problem = progress.load()
+    def __init__(self, svc: Service, site: SiteConfig, args: argparse.Namespace) -> None:
+        self.svc = svc
+        self.args = args
+        self.keys = Keys(site.bridge, site.camera.id)
+        path = state_path(args.state_dir, site.bridge, site.camera.id)
+        self.comp, plan, self.start_events = start_compensator(CompensatorSettings.from_site(site), path)
+        self.state = DatumState(self.comp, path, plan)
+        self.alarms = AlarmState(list(site.alarms))
+        self.progress = ProgressFile(progress_path(args.state_dir, site.bridge, site.camera.id))
+        self.counts = {"resumed_from_store": 0, "resume_gaps": 0}
+        self.resume: Resume = Resume(None)
+        self.disp_pub: Any = None
+        self.motion_pub: Any = None
+
+    def start(self, rebase: _Rebaseliner) -> None:
+        """Declare this camera's publishers, report its start, load its progress, subscribe its corners."""
+        svc, keys = self.svc, self.keys
+        self.disp_pub = svc.publisher("displacements", keys=keys)
+        self.motion_pub = svc.publisher("motion", keys=keys)
+        for kind, subject, text in self.start_events:
+            svc.event(kind, subject, text, severity=_SEVERITY.get(kind, "info"), keys=keys)
+        last, problem = self.progress.load()
         if problem:
             log.warning("%s", problem)
-            svc.event("resume_gap", camera, problem, severity="warning")
-        resume = Resume(last)
-        counts = {"resumed_from_store": 0, "resume_gaps": 0}
+            svc.event("resume_gap", keys.camera, problem, severity="warning", keys=keys)
+        self.resume = Resume(last)
+        svc.add_health(lambda: dict(self.counts), keys=keys)
+        rebase.add(keys, self.comp)
+        svc.subscribe("corners", self.on_corners, keys=keys)
 
-        def handle(batch: Any) -> None:
-            obs = messages.observations_from_table(batch)
-            res = comp.process(obs)
-            events = res.events + state.after(res.events)  # the file first: an event never gets ahead of it
-            if res.displacements:
-                disp_pub.put(messages.displacements_table(res.displacements, bridge, camera))
-            if res.motion:
-                motion_pub.put(messages.motion_table(res.motion, bridge, camera))
-            for kind, subject, text in events:
-                svc.event(kind, subject, text, severity=_SEVERITY.get(kind, "info"), seq=res.seq, t_ns=res.t_capture_ns)
-            for d in res.displacements:
-                if d.method != comp.primary:
-                    continue
-                for a in alarms.update(d):  # alarm transitions with their alarm fields (events v2)
-                    svc.publish_event(a.event(seq=res.seq, t_ns=res.t_capture_ns))
-            progress.handled(res.seq, res.t_capture_ns)
-
-        def catch_up(seq: int, t_ns: int) -> None:
-            """The frames between the predecessor's last and this first new one, from the store (resume.py)."""
-            gap = resume.first(seq, t_ns)
-            if gap is None:
-                return
-            log.info(
-                "resume: frames %d..%d are no longer in detect's cache; asking the store", gap.seq_from, gap.seq_to
+    def handle(self, batch: Any) -> None:
+        bridge, camera = self.keys.bridge, self.keys.camera
+        comp, svc = self.comp, self.svc
+        obs = messages.observations_from_table(batch)
+        res = comp.process(obs)
+        events = res.events + self.state.after(res.events)  # the file first: an event never gets ahead of it
+        if res.displacements:
+            self.disp_pub.put(messages.displacements_table(res.displacements, bridge, camera))
+        if res.motion:
+            self.motion_pub.put(messages.motion_table(res.motion, bridge, camera))
+        for kind, subject, text in events:
+            svc.event(
+                kind,
+                subject,
+                text,
+                severity=_SEVERITY.get(kind, "info"),
+                seq=res.seq,
+                t_ns=res.t_capture_ns,
+                keys=self.keys,
             )
-            with zenoh.open(svc.conf) as side:  # not the session the corners arrive on (resume.store_fetch)
-                frames, problem = recover(gap, store_fetch(side, svc.keys.query), args.resume_wait_s)
-            for b in frames:
-                handle(b)
-            counts["resumed_from_store"] += len(frames)
-            log.info("resume: %d frame(s) of %d..%d handled from the store", len(frames), gap.seq_from, gap.seq_to)
-            if problem:
-                counts["resume_gaps"] += 1
-                log.warning("resume: %s", problem)
-                svc.event("resume_gap", camera, problem, severity="warning", seq=gap.seq_from)
+        for d in res.displacements:
+            if d.method != comp.primary:
+                continue
+            for a in self.alarms.update(d):  # alarm transitions with their alarm fields (events v2)
+                svc.publish_event(a.event(seq=res.seq, t_ns=res.t_capture_ns), keys=self.keys)
+        self.progress.handled(res.seq, res.t_capture_ns)
 
-        def on_corners(msg: Message) -> None:
-            check_identity(msg.key, msg.batch, msg.stamp.source if msg.stamp else None)  # bridge/camera = the key's
-            if resume.pending and msg.batch.num_rows:
-                catch_up(int(msg.batch.column("seq")[0].as_py()), int(msg.batch.column("t_capture_ns")[0].as_py()))
-            handle(msg.batch)
+    def catch_up(self, seq: int, t_ns: int) -> None:
+        """The frames between the predecessor's last and this first new one, from the store (resume.py)."""
+        gap = self.resume.first(seq, t_ns)
+        if gap is None:
+            return
+        where = self.keys.base
+        log.info(
+            "resume %s: frames %d..%d are no longer in detect's cache; asking the store",
+            where,
+            gap.seq_from,
+            gap.seq_to,
+        )
+        with zenoh.open(self.svc.conf) as side:  # not the session the corners arrive on (resume.store_fetch)
+            frames, problem = recover(gap, store_fetch(side, self.keys.query), self.args.resume_wait_s)
+        for b in frames:
+            self.handle(b)
+        self.counts["resumed_from_store"] += len(frames)
+        log.info(
+            "resume: %d frame(s) of %d..%d handled from the store (%s)", len(frames), gap.seq_from, gap.seq_to, where
+        )
+        if problem:
+            self.counts["resume_gaps"] += 1
+            log.warning("resume %s: %s", where, problem)
+            self.svc.event(
+                "resume_gap", self.keys.camera, problem, severity="warning", seq=gap.seq_from, keys=self.keys
+            )
 
-        svc.every(0.5, progress.tick, "progress")
-        svc.on_stop(progress.close)
-        svc.add_health(lambda: dict(counts))
-        _Rebaseliner(svc, comp)
-        svc.subscribe("corners", on_corners)
+    def on_corners(self, msg: Message) -> None:
+        check_identity(msg.key, msg.batch, msg.stamp.source if msg.stamp else None)  # bridge/camera = the key's
+        if self.resume.pending and msg.batch.num_rows:
+            self.catch_up(int(msg.batch.column("seq")[0].as_py()), int(msg.batch.column("t_capture_ns")[0].as_py()))
+        self.handle(msg.batch)
+
+
+def run(args: argparse.Namespace) -> int:
+    sites = load_sites_or_exit(args)
+    if sites is None:
+        return EXIT_CONFIG
+    with make_service("compensate", sites, args) as svc:
+        cams = [_CameraState(svc, site, args) for site in sites]
+        rebase = _Rebaseliner(svc)
+        for cam in cams:
+            cam.start(rebase)
+
+        def tick() -> None:
+            for cam in cams:
+                cam.progress.tick()
+
+        def close() -> None:
+            for cam in cams:
+                cam.progress.close()
+
+        svc.every(0.5, tick, "progress")
+        svc.on_stop(close)
+        if len(cams) > 1:
+            log.info("compensate: serving %d cameras", len(cams))
         return svc.run()

@@ -4,12 +4,18 @@ Journal first (an fsynced Arrow IPC segment per stream and source), then Parquet
 partitions, deterministic names, idempotent), on a local path or an S3-compatible bucket. A Zenoh queryable on
 ``bridgecam/<bridge>/<camera>/history`` answers ``?stream=displacements;target=T3;from=<ns>;to=<ns>;limit=N``
 with Arrow IPC messages of the stream's schema.
+
+One process stores one camera (one site file) or many (``bridgecam store a.toml b.toml ...`` or ``--sites DIR``):
+one journal and one sink for all of them (the journal's and the lake's keys already carry bridge and camera), a
+subscription per camera and stream (each camera's inbox served in turn by the one worker), a history queryable,
+liveliness token and health record per camera, and one thread answering every camera's history queries.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import queue
 import sys
 import threading
 import time
@@ -18,14 +24,14 @@ from pathlib import Path
 from typing import Any
 
 import pyarrow as pa
-import zenoh
 
 from bridgecam.common.identity import check_identity
 from bridgecam.common.runtime import QOS, Message, Service, best_effort, zenoh_encoding
-from bridgecam.common.svcargs import EXIT_CONFIG, add_service_arguments, load_site_or_exit, make_service
+from bridgecam.common.svcargs import EXIT_CONFIG, add_service_arguments, load_sites_or_exit, make_service
 from bridgecam.schemas import messages
 from bridgecam.schemas.codec import encode
 from bridgecam.schemas.errors import MessageError
+from bridgecam.schemas.keys import Keys
 from bridgecam.store.core import Store
 from bridgecam.store.crops import CropKeeper
 from bridgecam.store.fs import filesystem_for
@@ -39,7 +45,7 @@ REPLY_ROWS = 50_000
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    add_service_arguments(p)
+    add_service_arguments(p, multi=True)
     p.add_argument("--root", default="data/store", help="store root: a local path or s3://bucket/prefix")
     p.add_argument(
         "--journal", default=None, help="local journal directory (default <root>/../journal or ./data/journal)"
@@ -138,8 +144,8 @@ def history_batches(root: str, fs: Any, bridge: str, camera: str, params: dict[s
 
 
 def run(args: argparse.Namespace) -> int:
-    site = load_site_or_exit(args.site)
-    if site is None:
+    sites = load_sites_or_exit(args)
+    if sites is None:
         return EXIT_CONFIG
     try:
         fs, root = filesystem_for(
@@ -167,42 +173,53 @@ def run(args: argparse.Namespace) -> int:
     )
     store.recover()
     streams = [s for s in args.streams.split(",") if s]
-    bridge, camera = site.bridge, site.camera.id
 
-    keeper = CropKeeper(args.crop_rate_hz, args.crop_max_side_px) if args.crop_rate_hz > 0 else None
-
-    with make_service("store", site, args) as svc:
+    with make_service("store", sites, args) as svc:
         _report_storage(svc, store)
-        for stream in streams:
-            key = svc.keys.health() if stream == "health" else None
-
-            def on_msg(msg: Message, stream: str = stream) -> None:
-                # bridge and camera from the key the ACL bound to the sender's certificate, never from the payload
-                ident = check_identity(msg.key, msg.batch, msg.stamp.source if msg.stamp else None)
-                store.append(stream, logical_source(ident.bridge, ident.camera, msg), msg.batch)
-                if keeper is not None and stream == "corners":
-                    keeper.on_corners(msg.batch)  # where each target is, for the crops
-
-            svc.subscribe(stream, on_msg, key=key)
-        if keeper is not None and "corners" in streams:
-            _keep_crops(svc, store, bridge, camera, keeper)
+        for keys in svc.cameras:
+            keeper = CropKeeper(args.crop_rate_hz, args.crop_max_side_px) if args.crop_rate_hz > 0 else None
+            _subscribe_camera(svc, store, keys, streams, keeper)
         store.start_committing(args.commit_s, args.compact_s)
         svc.on_stop(store.close)
-        _serve_history(svc, root, fs, bridge, camera, store)
+        _serve_history(svc, root, fs, store=store)
+        if len(svc.cameras) > 1:
+            log.info("store: serving %d cameras", len(svc.cameras))
         code = svc.run()
     log.info("store: %d rows journaled; sink %s", store.rows, store.sink.stats)
     return code
 
 
+def _subscribe_camera(svc: Service, store: Store, keys: Keys, streams: list[str], keeper: CropKeeper | None) -> None:
+    """One camera's record streams into the store (and its crops, with a keeper)."""
+    for stream in streams:
+        key = keys.health() if stream == "health" else None
+
+        def on_msg(msg: Message, stream: str = stream) -> None:
+            # bridge and camera from the key the ACL bound to the sender's certificate, never from the payload
+            ident = check_identity(msg.key, msg.batch, msg.stamp.source if msg.stamp else None)
+            store.append(stream, logical_source(ident.bridge, ident.camera, msg), msg.batch)
+            if keeper is not None and stream == "corners":
+                keeper.on_corners(msg.batch)  # where each target is, for the crops
+
+        svc.subscribe(stream, on_msg, key=key, keys=keys)
+    if keeper is not None and "corners" in streams:
+        _keep_crops(svc, store, keys, keeper)
+
+
 def _report_storage(svc: Service, store: Store) -> None:
     """Storage outages become events (queued from the commit thread, published by the worker) and the
     store's counters go into its health record under ``extra.store``."""
-    store.on_event = lambda kind, subject, message, severity: svc.event(kind, subject, message, severity)
+
+    def on_event(kind: str, subject: str, message: str, severity: str) -> None:
+        for keys in svc.cameras:  # an outage of the storage is every served camera's
+            svc.event(kind, subject, message, severity, keys=keys)
+
+    store.on_event = on_event
     store.is_stopping = lambda: svc.stopping
     svc.add_health(lambda: {"store": store.health()})
 
 
-def _keep_crops(svc: Service, store: Store, bridge: str, camera: str, keeper: CropKeeper) -> None:
+def _keep_crops(svc: Service, store: Store, keys: Keys, keeper: CropKeeper) -> None:
     """Journal decimated per-target crops of capture's ``rois`` as the ``crops`` stream (bridgecam.store.crops);
     the keeper learns where the targets are from the ``corners`` this store journals.
 
@@ -219,36 +236,50 @@ def _keep_crops(svc: Service, store: Store, bridge: str, camera: str, keeper: Cr
         if batch is not None:
             store.append("crops", logical_source(ident.bridge, ident.camera, msg), batch)
 
-    svc.subscribe("rois", on_rois, qos=best_effort("rois"), history=False)
+    svc.subscribe("rois", on_rois, qos=best_effort("rois"), history=False, keys=keys)
 
 
-def _serve_history(svc: Service, root: str, fs: Any, bridge: str, camera: str, store: Store | None = None) -> None:
-    """History queryable, answered on its own thread (never on a Zenoh thread).
+def _serve_history(svc: Service, root: str, fs: Any, store: Store | None = None) -> None:
+    """History queryables of every camera served, answered on one thread of their own (never on a Zenoh thread:
+    Zenoh's callback only queues the query).
 
     Every reply goes on the same key, so a getter must ask for ``ConsolidationMode.NONE`` (DESIGN.md rule 13;
     ``bridgecam query`` does). Before answering, the journal's tail is committed, so the answer includes every
     row received so far; while commits fail (S3 down, disk full) it holds what is committed, and the failed
     commit is counted like any other (:mod:`bridgecam.store.core`).
     """
-    q = svc.session.declare_queryable(svc.keys.query, zenoh.handlers.FifoChannel(16))
+    queries: queue.Queue[tuple[Keys, Any] | None] = queue.Queue(maxsize=16 * len(svc.cameras))
+
+    def on_query(keys: Keys, query: Any) -> None:
+        try:
+            queries.put_nowait((keys, query))
+        except queue.Full:
+            query.reply_err("the store's history queue is full: ask again")
+            query.drop()
+
+    qs = [svc.session.declare_queryable(keys.query, lambda q, k=keys: on_query(k, q)) for keys in svc.cameras]
     qos = QOS["history"]
 
     def serve() -> None:
-        while True:
+        held = qs  # the queryables live as long as this thread
+        while held and not svc._closed:
             try:
-                query = q.recv()
-            except Exception:
+                got = queries.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            if got is None:
                 return
+            keys, query = got
             t0 = time.monotonic()
             try:
                 params = parse_parameters(str(query.parameters))
                 if store is not None:
                     store.commit()  # the uncommitted tail becomes Parquet (idempotent), then it is answered too
                 rows = 0
-                for b in history_batches(root, fs, bridge, camera, params):
+                for b in history_batches(root, fs, keys.bridge, keys.camera, params):
                     rows += b.num_rows
                     query.reply(
-                        svc.keys.query,
+                        keys.query,
                         encode(b),
                         encoding=zenoh_encoding(messages.schema_name(b.schema) or ""),
                         congestion_control=qos.congestion_control,
@@ -256,7 +287,8 @@ def _serve_history(svc: Service, root: str, fs: Any, bridge: str, camera: str, s
                         express=qos.express,
                     )
                 log.info(
-                    "history %s: %d rows in %.0f ms",
+                    "history %s %s: %d rows in %.0f ms",
+                    keys.base,
                     params,
                     rows,
                     (time.monotonic() - t0) * 1e3,
