@@ -27,8 +27,11 @@ scene's exact corners, each camera at the given rate, the cameras spread evenly 
 frame's capture time taken when it is sent. It reports per N: corner frames sent, displacement records expected
 (the Compensator run offline over the same frames: one code path) and committed, lost and duplicated (the Parquet
 read back with DuckDB after a clean stop of the store), the rate really sent, latency from capture time to the
-displacement received by a subscriber of this script (p50 / p99 / max), CPU seconds per second and RSS (peak
-``VmHWM``) of compensate, store and the router, and each service's start-up (spawn to every camera's token).
+displacement received by a subscriber of this script (p50 / p99 / max, and the worst camera's p99), CPU seconds
+per second (from the first frame sent to the last displacement received: the run waits until every frame's
+displacements arrived, or nothing new came for 60 s) and RSS (peak ``VmHWM``) of compensate, store and the
+router, their threads, and each service's start-up (spawn to every camera's token). The store runs with its
+default commit interval (10 s) and ``--crop-rate-hz 0`` (no regions reach it).
 Prints a table and writes ``bench/results/scale_cameras.json``.
 
     .venv/bin/python bench/scale.py cameras [--cameras 1 10 25 50] [--fps 2] [--seconds 30]
@@ -498,12 +501,19 @@ def cameras_run(n_cams: int, fps: float, seconds: float, method: str, work: Path
                             late_max = max(late_max, -d)
                         pub.put(_corners_batch(corners, seq, time.time_ns(), b, "cam0"))
                 t_sent = time.monotonic()
+                # until every frame's displacements arrived (compensate catches up with its queue), or nothing new
+                # came for 60 s (a stall, reported as frames missing), with a hang guard of 1,800 s
                 want = n_cams * n_frames
-                deadline = t_sent + max(120.0, 4 * seconds)
-                while time.monotonic() < deadline:
+                last_n, last_t = -1, time.monotonic()
+                while time.monotonic() - t_sent < 1800.0:
                     with lock:
-                        if len(got) >= want:
-                            break
+                        n_got = len(got)
+                    if n_got >= want:
+                        break
+                    if n_got != last_n:
+                        last_n, last_t = n_got, time.monotonic()
+                    elif time.monotonic() - last_t > 60.0:
+                        break
                     time.sleep(0.1)
                 t_end = time.monotonic()
                 cpu1 = {k: _cpu_s(pid) for k, pid in pids.items()}
@@ -564,6 +574,8 @@ def cameras_run(n_cams: int, fps: float, seconds: float, method: str, work: Path
         "latency_p99_best_camera_ms": min(cam_p99) if cam_p99 else float("nan"),
         "latency_p99_worst_camera_ms": max(cam_p99) if cam_p99 else float("nan"),
         "wall_s": wall,
+        "send_s": send_s,
+        "catch_up_after_send_s": t_end - t_sent,
         "cpu_s_per_s": {k: (cpu1[k] - cpu0[k]) / wall for k in cpu1},
         "rss_mib_max": {k: float(np.nanmax(v)) if v else float("nan") for k, v in rss.items()},
         "rss_mib_peak_hwm": hwm,

@@ -167,3 +167,56 @@ def test_one_compensate_and_one_store_serve_three_cameras_exactly_once_across_a_
     )
     assert {(b, c) for _, b, c in from_store} == {("ba", "cam0")}, from_store
     assert int(from_store[0][0]) >= DOWN[("ba", "cam0")] - CACHE
+
+
+def test_one_detect_measures_two_cameras_regions_each_on_its_own_keys(router: RouterProcess, tmp_path: Path) -> None:
+    """ROI mode, central detect: two captures (two bridges, the same recorded frames) through one detect process
+    and one store; every frame of each camera is measured once and stored on that camera's keys."""
+    from bridgecam.schemas.site import load_site
+    from bridgecam.sim.export import export_scenario
+
+    n = 6
+    export_scenario("bridge-model", tmp_path / "frames", frames=n)
+    base = load_site(tmp_path / "frames" / "site.toml").model_dump(mode="json", exclude_none=True)
+    base["source"] = {"kind": "folder", "path": str(tmp_path / "frames"), "pace": "fast"}
+    sites_dir = tmp_path / "sites"
+    sites_dir.mkdir()
+    cams = (("ma", "cam0"), ("mb", "cam0"))
+    for b, c in cams:
+        data = {**base, "bridge": b, "camera": {**base["camera"], "id": c}}
+        (sites_dir / f"{b}.toml").write_text(parse_site(data).to_toml())
+    n_targets = len(base["targets"])
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    root = tmp_path / "store"
+    conn = ["--connect", router.endpoint]
+    store = _start("store", "--sites", str(sites_dir), *conn, "--root", str(root), "--commit-s", "1", logs=logs)
+    detect = _start("detect", "--sites", str(sites_dir), *conn, logs=logs)
+    captures: list[subprocess.Popen[bytes]] = []
+    keys = [Keys(*c) for c in cams]
+    try:
+        with Service("watch", keys, client_config(router.endpoint), instance="test") as w:
+            _wait_tokens(w, "store", keys, store, logs)
+            _wait_tokens(w, "detect", keys, detect, logs)
+        for b, _ in cams:
+            captures.append(_start("capture", str(sites_dir / f"{b}.toml"), *conn, "--roi", logs=logs))
+        for cap in captures:
+            assert cap.wait(timeout=600) == 0, (logs / "capture.log").read_text()[-3000:]
+
+        def stored() -> int:
+            return len(set(_sql(root, "corners", "bridge, camera, seq, target_id")))
+
+        assert wait_until(lambda: stored() >= len(cams) * n * n_targets, 300.0), stored()
+    finally:
+        for cap in captures:
+            terminate(cap, 30.0, "capture")
+        assert terminate(detect, 60.0, "detect") == 0, (logs / "detect.log").read_text()[-3000:]
+        assert terminate(store, 60.0, "store") == 0, (logs / "store.log").read_text()[-3000:]
+    rows = _sql(root, "corners", "bridge, camera, seq, target_id, status")
+    assert len(rows) == len({r[:4] for r in rows}) == len(cams) * n * n_targets  # once each
+    for b, c in cams:
+        mine = [r for r in rows if (r[0], r[1]) == (b, c)]
+        assert {r[2] for r in mine} == set(range(n)), (b, c)
+        assert sum(1 for r in mine if r[4] == 0) >= n_targets * (n - 1), (b, c)  # measured, not only lost
+    health = set(_sql(root, "health", "bridge, camera, service"))
+    assert {(b, c, "detect") for b, c in cams} <= health
