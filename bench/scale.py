@@ -470,7 +470,19 @@ def cameras_run(n_cams: int, fps: float, seconds: float, method: str, work: Path
                     with lock:
                         got.setdefault((bridge, seq), (now - t_cap) / 1e6)
 
+                store_handled: dict[str, int] = {}  # bridge -> min(corners, displacements) messages the store handled
+
+                def on_store_health(msg: Message) -> None:
+                    from bridgecam.schemas.messages import health_from_batch
+
+                    row = health_from_batch(msg.batch)
+                    streams = row["extra"].get("streams", {})
+                    done = min(int(streams.get(k, {}).get("handled", 0)) for k in ("corners", "displacements"))
+                    with lock:
+                        store_handled[str(row["bridge"])] = done
+
                 watch.subscribe("displacements", on_disp, key="bridgecam/*/*/displacements")
+                watch.subscribe("health", on_store_health, key="bridgecam/*/*/health/store")
                 watcher = threading.Thread(target=watch.run, daemon=True)
                 watcher.start()
                 pubs = [det.publisher("corners", keys=k) for k in keys]
@@ -517,6 +529,21 @@ def cameras_run(n_cams: int, fps: float, seconds: float, method: str, work: Path
                     time.sleep(0.1)
                 t_end = time.monotonic()
                 cpu1 = {k: _cpu_s(pid) for k, pid in pids.items()}
+                # the store stopped before it handled everything would leave the rest to its restart (its journal
+                # and the publishers' caches): wait until its health says every camera's corners and displacements
+                # messages were handled, or nothing new came for 60 s
+                last_n, last_t = -1, time.monotonic()
+                while True:
+                    with lock:
+                        n_done = sum(min(store_handled.get(b, 0), n_frames) for b in bridges)
+                    if n_done >= want:
+                        break
+                    if n_done != last_n:
+                        last_n, last_t = n_done, time.monotonic()
+                    elif time.monotonic() - last_t > 60.0:
+                        break
+                    time.sleep(0.2)
+                t_store = time.monotonic()
                 cpu1["bench"] = time.process_time()  # this script: the cameras' publishers and the watcher
                 hwm = {k: _proc_status(pid, "VmHWM") for k, pid in pids.items()}
                 threads = {k: _threads(pid) for k, pid in pids.items()}
@@ -524,6 +551,9 @@ def cameras_run(n_cams: int, fps: float, seconds: float, method: str, work: Path
                 watcher.join(30.0)
         stop_poll.set()
         codes = {name: terminate(procs.pop(name), 300.0, name) for name in ("compensate", "store")}
+        tails = {
+            name: (logs / f"{name}.log").read_text(errors="replace")[-4000:] for name, c in codes.items() if c != 0
+        }
     finally:
         stop_poll.set()
         for name, p in list(procs.items())[::-1]:
@@ -582,6 +612,8 @@ def cameras_run(n_cams: int, fps: float, seconds: float, method: str, work: Path
         "startup_s": startup_s,
         "threads": threads,
         "exit_codes": codes,
+        "store_handled_all_after_send_s": t_store - t_sent,
+        "log_tails_of_failed_exits": tails,
     }
 
 
