@@ -12,9 +12,13 @@ independent tasks (one per corner part, compensation scenario and end-to-end run
 2. Compensation model error: bench/compensation.py with exact corners (no noise, no rendering), the site's default
    [compensation]. Requirements: paper <= 0.1 % and full pose <= 0.01 % of the uncorrected error (radial RMSE
    ratio) on the slide-table, outdoor, bridge-model and clear two-reference scenarios; full pose max |error| <=
-   0.01 mm on roll, z-motion, out-of-plane and out-of-plane-roll (where the paper's method fails).
+   0.01 mm on roll, z-motion, out-of-plane and out-of-plane-roll (where the paper's method fails). Those four are fed
+   every frame of their run (the d_z filter and the model selection are stateful: judged as `bridgecam process`
+   runs them), the others frames spread over their run.
 3. End to end (bridgecam.app.evaluate: render -> Tracker -> Compensator, the code path of `bridgecam process`),
-   frames subsampled evenly over each run, frame 0 (the datum) first; ``lens-distortion`` renders through a lens
+   frames subsampled evenly over each run, frame 0 (the datum) first, except the runs beyond the paper's model
+   (roll, z-motion, out-of-plane, out-of-plane-roll: every frame, since the d_z Kalman filter must be fed every
+   frame to be judged as `bridgecam process` runs it; a few minutes); ``lens-distortion`` renders through a lens
    (about 8 px of distortion at the image edge) and its site config carries the full calibration. Site configs carry only what an installer
    knows (sim.scenarios.installer_site_config: approximate positions off by up to +-30 px, seeded; no search
    regions); the tracker acquires the plates and guesses every corner itself. Primary method = the site default
@@ -27,7 +31,7 @@ independent tasks (one per corner part, compensation scenario and end-to-end run
    uncorrected RMSE against the paper's "without" column is the scenes' calibration (their motion is sized to
    it), printed as such.
 
-Exit status 1 when any check fails. Default frame counts keep the whole bench to a few minutes on 2 busy cores;
+Exit status 1 when any check fails. Default frame counts keep the whole bench to ~10 minutes on 2 busy cores;
 ``--long`` runs 4x the frames.
 """
 
@@ -99,6 +103,7 @@ PAPER_FACTOR = 1.05  # default method: corrected RMSE <= 1.05 x the paper's on t
 COVERAGE_MIN = 0.99  # share of frames with a finite value, wherever the scene keeps the plates visible
 OOP_LIMIT_MM = 0.05  # out-of-plane scenes, default site config: corrected RMSE per target and axis
 TILT_DELTA_DEG = 0.2
+ALL_FRAMES = 1_000_000  # a frame count past every run's length: subsample() then gives every frame
 TILT_LIMIT_MM = 0.01
 PAPER_SLIDE_TEXT = "max <= 0.01"  # METHOD.md §5.1: largest error after compensation
 PAPER_BRIDGE_RMSE_MM = (0.16, 0.11)  # METHOD.md §5.3, against laser vibrometers (hot-air turbulence)
@@ -343,10 +348,10 @@ def make_plan(args: argparse.Namespace) -> Plan:
     if args.quick:
         plan = Plan(True, (6, 4), (3, 3), 40, dict.fromkeys(GROUPS, 8), args.seed)
     else:
-        f = {"outdoor": 16, "slide": 12, "bridge": 16, "clear": 60, "beyond": 40}
+        f = {"outdoor": 16, "slide": 12, "bridge": 16, "clear": 60, "beyond": ALL_FRAMES}
         plan = Plan(False, (24, 6), (10, 4), 200, f, args.seed)
     if args.long:
-        plan.frames = {g: 4 * v for g, v in plan.frames.items()}
+        plan.frames = {g: min(4 * v, ALL_FRAMES) for g, v in plan.frames.items()}
         plan.comp_frames *= 3
     for g in GROUPS:
         v = getattr(args, f"frames_{g}")
@@ -377,14 +382,16 @@ def make_tasks(plan: Plan, parts: set[str], s_per_frame: float) -> list[Task]:
         tasks.append(Task("corners_b", "b", {"seed": plan.seed + 1, "n_seq": n, "n_frames": f}, 1.5 * n * f))
     if "compensation" in parts:
         for name in COMP_RATIO_ROWS + COMP_ABS_ROWS:
-            # the site's default [compensation] (out_of_plane = "auto", per frame): what a user gets
-            params = {"name": name, "frames": plan.comp_frames, "out_of_plane": None, "window_s": None}
-            tasks.append(Task("comp", name, params, 0.02 * plan.comp_frames))
+            # the site's default [compensation] (out_of_plane = "auto"): what a user gets; the rows beyond the
+            # paper's model on every frame (stateful filter and model selection), unless --quick
+            n = plan.comp_frames if name in COMP_RATIO_ROWS or plan.quick else ALL_FRAMES
+            params = {"name": name, "frames": n, "out_of_plane": None, "window_s": None}
+            tasks.append(Task("comp", name, params, 0.02 * min(n, 2000)))
     if "e2e" in parts:
         names = E2E_ROWS + ([f"{n}-haze" for n in OUTDOOR] if plan.haze else [])
         for k, name in enumerate(names):
             n = plan.frames[_group(name)]
-            c = n * s_per_frame * (1.3 if name.startswith("slide") else 1.0)
+            c = min(n, 2000) * s_per_frame * (1.3 if name.startswith("slide") else 1.0)
             tilt = name in SLIDE + OUTDOOR + BRIDGE + CLEAR
             params = {"name": name, "overrides": {}, "count": n, "tilt": tilt, "site_seed": plan.seed + k}
             tasks.append(Task("e2e", name, params, c))
@@ -485,9 +492,12 @@ def report_corners(res: dict[str, Any]) -> list[str]:
 def report_compensation(res: dict[str, Any], checks: list[Check]) -> list[str]:
     pairs = sorted({(r["scenario_n_frames"], r["n_frames"]) for r in res.values()})
     counts = [f"{n} of {total}" for total, n in pairs]
+    every = [n for n in COMP_ABS_ROWS if n in res and res[n]["n_frames"] == res[n]["scenario_n_frames"]]
     lines = [
         "\n=== 2. Compensation model error (exact corners, reported sigma 1e-3 px; bench/compensation.py) ===",
-        f"Frames spread evenly over each whole run, frame 0 first ({', '.join(counts)}). RMSE mm x/y of the "
+        f"Frames spread evenly over each whole run, frame 0 first ({', '.join(counts)}); "
+        f"every frame for {', '.join(every) or 'none'} (the default's d_z filter and model selection are fed every "
+        "frame, as `bridgecam process` runs them). RMSE mm x/y of the "
         "measuring targets vs truth; ratio = corrected radial RMSE / uncorrected radial RMSE.",
         "'6-DoF' = the full pose's own model (roll, t_z and d_z estimated on every frame): its model error. "
         "'default' = the site's default (model selection auto): it holds what 1e-3 px corners do not show beyond "
@@ -728,7 +738,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=2024, help="seed of the corner benchmark")
     ap.add_argument("--long", action="store_true", help="4x the frames per run (and 3x the compensation frames)")
     ap.add_argument("--no-haze", action="store_true", help="leave out the outdoor runs with heat haze")
-    for g, dflt in (("outdoor", 16), ("slide", 12), ("bridge", 16), ("clear", 60), ("beyond", 40)):
+    for g, dflt in (("outdoor", "16"), ("slide", "12"), ("bridge", "16"), ("clear", "60"), ("beyond", "all")):
         ap.add_argument(f"--frames-{g}", type=int, default=None, help=f"frames per {g} run (default {dflt}; quick 8)")
     ap.add_argument("--out", default=str(OUT))
     args = ap.parse_args(argv)

@@ -207,14 +207,18 @@ class CompensationConfig(_Strict):
         default="auto",
         description=(
             "full pose: solve each target's motion along the bridge (d_z) from its corner separation. auto: per "
-            "target, only while its d_z is beyond its noise; true: always; false: never (d_z = 0)"
+            "target, a Kalman filter fed every frame (docs/method.md), its value used while the data show the "
+            "target moving beyond its noise; true: the per-frame value on every frame; false: never (d_z = 0)"
         ),
     )
     out_of_plane_window_s: float = Field(
         default=0.0,
         ge=0,
         le=600,
-        description="causal smoothing window of the d_z estimate; 0 = per frame (no lag: real motion needs it)",
+        description=(
+            "out_of_plane = true only: causal local-linear smoothing window of the per-frame d_z; 0 = per frame "
+            "(a window lags real motion; auto uses its Kalman filter instead)"
+        ),
     )
     model_window_frames: int = Field(
         default=300, ge=1, le=100_000, description="frames over which auto decides what is estimated"

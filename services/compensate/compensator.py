@@ -16,8 +16,10 @@ are averaged into the new one, then a ``rebaseline`` event carries both.
 
 Full pose, model selection (METHOD.md §4; :mod:`bridgecam.compensate.modelselect`): the camera's roll and its
 translation along the optical axis are estimated only while the data show them beyond their noise (else held at
-0, the paper's assumption; ``weak_components``), and so is each target's motion along the bridge
-(``out_of_plane = "auto"``). What was estimated is recorded per record in the flags ``ROLL_ESTIMATED``,
+0, the paper's assumption; ``weak_components``). Each target's motion along the bridge (``out_of_plane =
+"auto"``) goes through its own Kalman filter, fed every frame (:mod:`bridgecam.compensate.dzfilter`), and is
+estimated while the filter's likelihood ratio says the target moves. What was estimated is recorded per record in
+the flags ``ROLL_ESTIMATED``,
 ``TZ_ESTIMATED``, ``DZ_ESTIMATED`` (model bits, not quality). A pose that does not converge or whose residual
 fails the chi-square consistency test (also with two references: their two redundant degrees of freedom) gives
 NaN + ``POSE_FAILED`` and one ``pose_failed`` event per episode.
@@ -42,6 +44,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 from collections import deque
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
@@ -49,7 +52,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from bridgecam.compensate import fullpose, modelselect, paper, scale, tiltcheck
+from bridgecam.compensate import dzfilter, fullpose, modelselect, paper, scale, tiltcheck
 from bridgecam.compensate.datum import Datum, average_datum
 from bridgecam.schemas.camera import CameraModel
 from bridgecam.schemas.site import CompensationConfig, CompensationMethod, SiteConfig, TargetConfig, UnitConfig
@@ -59,6 +62,7 @@ F64 = NDArray[np.float64]
 log = logging.getLogger(__name__)
 
 Event = tuple[str, str, str]
+
 _MethodResult = tuple[F64, F64, F64, F64, int, NDArray[np.int_]]  # d_mm, sigma_mm, dz_mm, scale_xy, unit, target flags
 
 
@@ -98,7 +102,6 @@ class _UnitState:
     ref_pose_cov: F64 = field(default_factory=lambda: np.zeros((6, 6)))  # 6-DoF pose covariance of the datum
     warm: dict[tuple[int, ...], tuple[F64, F64]] = field(default_factory=dict)  # held -> previous pose
     weak: dict[int, modelselect.WeakTest] = field(default_factory=dict)  # pose component -> test
-    dz_tests: dict[str, modelselect.WeakTest] = field(default_factory=dict)  # target -> d_z test
     pose_failed: bool = False
     fp_degenerate: str = ""
     degenerate_reported: bool = False
@@ -112,6 +115,10 @@ class _UnitState:
     disagreeing: set[str] = field(default_factory=set)
     missing_reported: bool = False
     dz_hist: dict[str, _DzHistory] = field(default_factory=dict)  # id -> (t_s, dz_m, var) rows in the window
+    dz_filters: dict[str, dzfilter.DzFilter] = field(default_factory=dict)  # id -> d_z Kalman filter (auto)
+    dz_held: tuple[int, ...] | None = None  # the pose model (held components) the filters' series is solved under
+    dz_detect: dict[str, dzfilter.DzFilter] = field(default_factory=dict)  # id -> filter of the 6-DoF d_z
+    full: fullpose.PoseEstimate | None = None  # this frame's 6-DoF pose
 
 
 class _DzHistory:
@@ -398,8 +405,10 @@ class Compensator:
         st.warm = {}
         window, burst = self.settings.model_window_frames, self.settings.model_burst_z
         st.weak = {k: modelselect.WeakTest(window, burst) for k in fullpose.HELD_COMPONENTS}
-        st.dz_tests = {tid: modelselect.WeakTest(window, burst) for tid in st.ids}
         st.dz_hist = {}
+        st.dz_filters = {}
+        st.dz_detect = {}
+        st.dz_held = None
         st.pose_failed = False
         st.haze_buf = np.full((max(self.haze_window, 1), 4 * st.n_ref), np.nan)
         st.haze_count = st.haze_next = 0
@@ -668,6 +677,7 @@ class Compensator:
             return None, uflags | int(DispFlag.POSE_FAILED)
         st.pose_failed = False
         st.warm[()] = (full.R_cam_from_world, full.t_cam_m)
+        st.full = full
         held = self._held_components(st, full)
         est = full
         if held:
@@ -748,20 +758,14 @@ class Compensator:
         d, cov = fullpose.solve_target_displacement(self.camera, R, t, P, c[idx], sig[idx], est.cov, mode is True)
         dz_on = np.full(len(idx), mode is True)
         if mode == "auto":
-            d3, cov3 = fullpose.solve_target_displacement(self.camera, R, t, P, c[idx], sig[idx], est.cov, True)
-            dz_l, var_l = d3[:, 2].tolist(), cov3[:, 2, 2].tolist()
-            var_datum = self._ref_cov(st, est.held, True)[idx, 2, 2].tolist()
-            dz_on = np.array(
-                [st.dz_tests[st.ids[k]].update(dz_l[j], var_l[j], var_datum[j]) for j, k in enumerate(idx)], dtype=bool
-            )
-            d = np.where(dz_on[:, None], d3, d)
-            cov = np.where(dz_on[:, None, None], cov3, cov)
-        if dz_on.any() and self.out_of_plane_window_s > 0:
-            on = idx[dz_on]
-            d_s, cov_s = self._smoothed_out_of_plane(st, obs, on, d[dz_on], cov[dz_on], est, c, sig)
-            d[dz_on], cov[dz_on] = d_s, cov_s
+            d, cov, dz_on = self._filtered_out_of_plane(st, obs, idx, est, c, sig, d, cov)
+        elif dz_on.any() and self.out_of_plane_window_s > 0:
+            d, cov = self._smoothed_out_of_plane(st, obs, idx, d, cov, est, c, sig)
+        # the datum's own noise: for a filtered d_z its offset is inside the filter's variance (a state)
         ref_cov = np.where(
-            dz_on[:, None, None], self._ref_cov(st, est.held, True)[idx], self._ref_cov(st, est.held, False)[idx]
+            (dz_on & (mode is True))[:, None, None],
+            self._ref_cov(st, est.held, True)[idx],
+            self._ref_cov(st, est.held, False)[idx],
         )
         cov = np.nan_to_num(cov) + np.nan_to_num(ref_cov)
         d_mm = np.full((n, 2), np.nan)
@@ -805,6 +809,115 @@ class Compensator:
         )
 
     # ------------------------------------------------------------------ helpers
+    def _filtered_out_of_plane(
+        self,
+        st: _UnitState,
+        obs: FrameObservations,
+        idx: NDArray[np.intp],
+        est: fullpose.PoseEstimate,
+        c: F64,
+        sig: F64,
+        d: F64,
+        cov: F64,
+    ) -> tuple[F64, F64, NDArray[np.bool_]]:
+        """``out_of_plane = "auto"``: each target's per-frame d_z feeds its Kalman filter
+        (:mod:`bridgecam.compensate.dzfilter`); d_z is estimated (the filtered value, d_x and d_y re-solved under it)
+        while the target moves: the likelihood ratio of a moving over a still target (``DzFilter.moving``) of a
+        second filter, fed the d_z solved under the frame's 6-DoF pose (the target's own motion: under a held
+        camera t_z, the camera's motion would show in every target's d_z). Else d_z is held at 0 (``d``, ``cov``:
+        the held solution).
+
+        The per-frame d_z depends on the pose model (a held camera t_z moves every target's d_z by the camera's
+        motion): when the model selection changes the held components, the filters' states are moved by the frame's
+        difference of the two models' per-frame d_z (:meth:`_model_shift`), so the series stays continuous. Where
+        the filtered value is less certain than the per-frame one (its first frames), the latter is used.
+        """
+        cam, R, t, P = self.camera, est.R_cam_from_world, est.t_cam_m, st.points_m[idx]
+        ci, si = c[idx], sig[idx]
+        d3, cov3 = fullpose.solve_target_displacement(cam, R, t, P, ci, si, est.cov, True)
+        var_datum_est = self._ref_cov(st, est.held, True)[idx, 2, 2]
+        var_datum = var_datum_est.tolist()
+        if est.held and st.full is not None:  # the target's own motion: d_z under the 6-DoF pose, for the detection
+            full = st.full
+            d6, cov6 = fullpose.solve_target_displacement(
+                cam, full.R_cam_from_world, full.t_cam_m, P, ci, si, full.cov, True
+            )
+            y6, v6 = d6[:, 2].tolist(), cov6[:, 2, 2].tolist()
+            vd6 = self._ref_cov(st, (), True)[idx, 2, 2].tolist()
+        else:
+            y6, v6, vd6 = d3[:, 2].tolist(), cov3[:, 2, 2].tolist(), var_datum
+        t_s = obs.t_capture_ns * 1e-9
+        t0_s = st.datum.t_capture_ns * 1e-9 if st.datum is not None else t_s
+        n = len(idx)
+        on, filt = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
+        zf, vf = np.zeros(n), np.zeros(n)
+        dz_l, var_l = d3[:, 2].tolist(), cov3[:, 2, 2].tolist()
+        if st.dz_held is not None and st.dz_held != est.held and st.dz_filters:
+            self._model_shift(st, est, idx, ci, si, d3[:, 2], cov3[:, 2, 2])
+        st.dz_held = est.held
+        for j, k in enumerate(idx.tolist()):
+            tid = st.ids[k]
+            f = st.dz_filters.get(tid)
+            if f is None:
+                f = st.dz_filters[tid] = dzfilter.DzFilter(t0_s, var_datum[j])
+            zf[j], vf[j] = f.update(t_s, dz_l[j], var_l[j])
+            g = st.dz_detect.get(tid)
+            if g is None:
+                g = st.dz_detect[tid] = dzfilter.DzFilter(t0_s, vd6[j])
+            g.update(t_s, y6[j], v6[j])
+            on[j] = f.n_updates > 0 and g.moving
+            filt[j] = vf[j] < (cov3[j, 2, 2] + var_datum_est[j]) * f.noise_scale
+        use = on & filt
+        d, cov = d.copy(), cov.copy()
+        if use.any():
+            d_s, cov_s = fullpose.solve_target_displacement(
+                cam, R, t, P[use], ci[use], si[use], est.cov, True, dz_fixed_m=zf[use], dz_var_m2=vf[use]
+            )
+            d[use], cov[use] = d_s, cov_s
+        raw = on & ~filt
+        d[raw], cov[raw] = (
+            d3[raw],
+            cov3[raw] + self._ref_cov(st, est.held, True)[idx[raw]] - self._ref_cov(st, est.held, False)[idx[raw]],
+        )
+        return d, cov, on
+
+    def _model_shift(
+        self,
+        st: _UnitState,
+        est: fullpose.PoseEstimate,
+        idx: NDArray[np.intp],
+        ci: F64,
+        si: F64,
+        dz_new: F64,
+        var_new: F64,
+    ) -> None:
+        """Move the d_z filters from the series of the previous pose model (``st.dz_held``) to this frame's one."""
+        old = st.dz_held if st.dz_held is not None else ()
+        refs = [k for k in range(st.n_ref) if k in set(idx.tolist())]
+        rows = [int(np.flatnonzero(idx == k)[0]) for k in refs]
+        R0, t0 = st.warm.get(old, (est.R_cam_from_world, est.t_cam_m))
+        pose = fullpose.estimate_pose(
+            self.camera,
+            st.points_m[refs].reshape(-1, 3),
+            ci[rows].reshape(-1, 2),
+            si[rows].reshape(-1, 2),
+            R0,
+            t0,
+            held=old,
+        )
+        if not pose.converged:
+            return
+        d_old, cov_old = fullpose.solve_target_displacement(
+            self.camera, pose.R_cam_from_world, pose.t_cam_m, st.points_m[idx], ci, si, pose.cov, True
+        )
+        for j, k in enumerate(idx.tolist()):
+            f = st.dz_filters.get(st.ids[k])
+            step = float(dz_new[j] - d_old[j, 2])
+            if f is not None and math.isfinite(step):
+                # nested least squares: the variance of the difference of the two models' estimates is the
+                # difference of their variances
+                f.shift(step, abs(float(var_new[j]) - float(cov_old[j, 2, 2])))
+
     def _smoothed_out_of_plane(
         self,
         st: _UnitState,
@@ -816,7 +929,8 @@ class Compensator:
         c: F64,
         sig: F64,
     ) -> tuple[F64, F64]:
-        """Replace the per-frame d_z by its causal local-linear fit over ``out_of_plane_window_s``; re-solve d_x, d_y."""
+        """``out_of_plane = true`` with a window: replace the per-frame d_z by its causal local-linear fit over
+        ``out_of_plane_window_s``; re-solve d_x, d_y."""
         t_s = obs.t_capture_ns * 1e-9
         dz_s = np.full(len(idx), np.nan)
         var_s = np.full(len(idx), np.nan)
