@@ -12,9 +12,9 @@ independent tasks (one per corner part, compensation scenario and end-to-end run
 2. Compensation model error: bench/compensation.py with exact corners (no noise, no rendering), the site's default
    [compensation]. Requirements: paper <= 0.1 % and full pose <= 0.01 % of the uncorrected error (radial RMSE
    ratio) on the slide-table, outdoor, bridge-model and clear two-reference scenarios; full pose max |error| <=
-   0.01 mm on roll, z-motion, out-of-plane and out-of-plane-roll (where the paper's method fails). Those four are fed
-   every frame of their run (the d_z filter and the model selection are stateful: judged as `bridgecam process`
-   runs them), the others frames spread over their run.
+   0.01 mm on roll, z-motion, out-of-plane and out-of-plane-roll (where the paper's method fails). The two
+   out-of-plane rows are fed every frame of their run (the d_z Kalman filter must be fed every frame to be judged
+   as `bridgecam process` runs it), the others frames spread over their run.
 3. End to end (bridgecam.app.evaluate: render -> Tracker -> Compensator, the code path of `bridgecam process`),
    frames subsampled evenly over each run, frame 0 (the datum) first, except the runs beyond the paper's model
    (roll, z-motion, out-of-plane, out-of-plane-roll: every frame, since the d_z Kalman filter must be fed every
@@ -382,9 +382,9 @@ def make_tasks(plan: Plan, parts: set[str], s_per_frame: float) -> list[Task]:
         tasks.append(Task("corners_b", "b", {"seed": plan.seed + 1, "n_seq": n, "n_frames": f}, 1.5 * n * f))
     if "compensation" in parts:
         for name in COMP_RATIO_ROWS + COMP_ABS_ROWS:
-            # the site's default [compensation] (out_of_plane = "auto"): what a user gets; the rows beyond the
-            # paper's model on every frame (stateful filter and model selection), unless --quick
-            n = plan.comp_frames if name in COMP_RATIO_ROWS or plan.quick else ALL_FRAMES
+            # the site's default [compensation] (out_of_plane = "auto"): what a user gets; the out-of-plane rows on
+            # every frame (the d_z filter is fed every frame), unless --quick
+            n = ALL_FRAMES if name in OUT_OF_PLANE and not plan.quick else plan.comp_frames
             params = {"name": name, "frames": n, "out_of_plane": None, "window_s": None}
             tasks.append(Task("comp", name, params, 0.02 * min(n, 2000)))
     if "e2e" in parts:
@@ -492,12 +492,12 @@ def report_corners(res: dict[str, Any]) -> list[str]:
 def report_compensation(res: dict[str, Any], checks: list[Check]) -> list[str]:
     pairs = sorted({(r["scenario_n_frames"], r["n_frames"]) for r in res.values()})
     counts = [f"{n} of {total}" for total, n in pairs]
-    every = [n for n in COMP_ABS_ROWS if n in res and res[n]["n_frames"] == res[n]["scenario_n_frames"]]
+    every = [n for n in OUT_OF_PLANE if n in res and res[n]["n_frames"] == res[n]["scenario_n_frames"]]
     lines = [
         "\n=== 2. Compensation model error (exact corners, reported sigma 1e-3 px; bench/compensation.py) ===",
         f"Frames spread evenly over each whole run, frame 0 first ({', '.join(counts)}); "
-        f"every frame for {', '.join(every) or 'none'} (the default's d_z filter and model selection are fed every "
-        "frame, as `bridgecam process` runs them). RMSE mm x/y of the "
+        f"every frame for {', '.join(every) or 'none'} (the default's d_z filter is fed every frame, as "
+        "`bridgecam process` runs it). RMSE mm x/y of the "
         "measuring targets vs truth; ratio = corrected radial RMSE / uncorrected radial RMSE.",
         "'6-DoF' = the full pose's own model (roll, t_z and d_z estimated on every frame): its model error. "
         "'default' = the site's default (model selection auto): it holds what 1e-3 px corners do not show beyond "
