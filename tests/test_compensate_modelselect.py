@@ -121,3 +121,16 @@ def test_the_running_window_sums_equal_a_direct_computation_over_the_window() ->
             assert w._sf / m == pytest.approx(vf.mean(), rel=1e-9)
             var = max(w._s2 / m - (w._s / m) ** 2, 0.0)
             assert var == pytest.approx(v.var(), rel=1e-6, abs=1e-12 * max(1.0, offset * offset))
+
+
+def test_weak_test_estimates_pure_noise_with_a_datum_offset_in_under_one_percent_of_the_frames() -> None:
+    # docs/method.md: with PERSIST_FRAMES = 1 about 0.8 % (each such frame costs at most the break-even)
+    rng = np.random.default_rng(0)
+    n_est = n = 0
+    for _ in range(40):
+        w = WeakTest(300, 6.0)
+        offset = rng.normal(0.0, 1.0)  # the datum's own noise, one per run
+        for v in rng.normal(0.0, 1.0, 2000) + offset:
+            n_est += w.update(float(v), 1.0, 1.0)
+            n += 1
+    assert n_est / n < 0.01

@@ -55,8 +55,12 @@ BREAK_EVEN_Z2 = 2.0
 MIN_FRAMES = 3
 """Frames before the variation test can decide (until then only an offset or a sudden frame beyond ``burst_z``)."""
 
-PERSIST_FRAMES = 2
-"""Consecutive frames beyond :data:`PERSIST_Z` sigmas (same side) that make a quantity estimated."""
+PERSIST_FRAMES = 1
+"""Consecutive frames beyond :data:`PERSIST_Z` sigmas (same side) that make a quantity estimated. One: with two,
+a roll growing out of exact corners' noise (reported 1e-3 px) was held until the third spread frame of the roll
+scene, 0.031 mm (bench/accuracy.py, part 2); with one it is estimated at ~3 sigma (0.0015 mm), at the price of
+estimating pure noise in ~0.8 % of the frames instead of ~0.04 % (each such frame costs the estimated model's
+noise, the break-even at most: the clear-site checks of part 3 are unchanged)."""
 
 PERSIST_Z = 3.0
 """Sigmas (frame and datum noise) of the persistence test."""
