@@ -11,7 +11,14 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 TOP = ("services", "schemas", "sim", "app", "bench", "deploy", "docs", "tests", "examples", ".ci")
 DOCS = sorted(
-    [REPO / "README.md", *REPO.glob("docs/*.md"), *REPO.glob("*/README.md"), *REPO.glob("services/*/README.md")]
+    d
+    for d in [
+        REPO / "README.md",
+        *REPO.glob("docs/*.md"),
+        *REPO.glob("*/README.md"),
+        *REPO.glob("services/*/README.md"),
+    ]
+    if not any(part.startswith(".") for part in d.relative_to(REPO).parts)  # not .pytest_cache/README.md
 )
 # `path`, a Markdown link target, or a bare path after a space: starting with a top-level folder of the repository
 _CANDIDATE = re.compile(r"(?:`|\]\(|\s)((?:" + "|".join(re.escape(t) for t in TOP) + r")/[^\s`)\"',;:]*)")
