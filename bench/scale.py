@@ -352,15 +352,6 @@ def _proc_status(pid: int, field: str) -> float:
     return float("nan")
 
 
-def _cpu_s(pid: int) -> float:
-    """User + system CPU seconds of a process (from /proc)."""
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except OSError:
-        return float("nan")
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
 def _threads(pid: int) -> int:
     try:
         for line in Path(f"/proc/{pid}/status").read_text().splitlines():
@@ -402,6 +393,7 @@ def _corners_batch(corners: dict[str, np.ndarray], seq: int, t_ns: int, bridge: 
 def cameras_run(n_cams: int, fps: float, seconds: float, method: str, work: Path) -> dict[str, Any]:
     """One run: N cameras at ``fps`` for ``seconds`` through one compensate and one store (module docstring)."""
     import duckdb
+    from throughput import _cpu_s  # the streaming bench's CPU reader (/proc)
 
     from bridgecam.app.supervisor import spawn, terminate, wait_listening
     from bridgecam.common.net import free_port

@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import datetime as dt
 from collections.abc import Sequence
+from pathlib import Path
 
+import duckdb
 import numpy as np
 import pyarrow as pa
 
@@ -162,3 +164,13 @@ def doc_schema_lines() -> dict[str, list[tuple[str, str]]]:
         stream, cols = line.split(": ", 1)
         out[stream] = [tuple(c.split(" ", 1)) for c in cols.split(", ")]  # type: ignore[misc]
     return out
+
+
+def lake_rows(root: Path, stream: str, cols: str) -> list[tuple]:
+    """``cols`` of every row of ``stream`` in the Parquet lake at ``root``, read by DuckDB (none before a commit)."""
+    try:
+        return duckdb.sql(
+            f"select {cols} from read_parquet('{root}/stream={stream}/**/*.parquet', hive_partitioning=true)"
+        ).fetchall()
+    except duckdb.Error:
+        return []

@@ -21,9 +21,10 @@ import duckdb
 import numpy as np
 import pytest
 from compensate_scene import SLIDE, observe, pose, site, world_corners
-from zenoh_fixtures import RouterProcess, client_config, subprocess_env, wait_until
+from store_testdata import lake_rows
+from zenoh_fixtures import RouterProcess, client_config, start_cli, subprocess_env, wait_until
 
-from bridgecam.app.supervisor import spawn, terminate
+from bridgecam.app.supervisor import terminate
 from bridgecam.common.runtime import Message, Service
 from bridgecam.compensate.datum import Datum, read_state
 from bridgecam.compensate.datumstate import state_path
@@ -41,25 +42,6 @@ P2_MOVE_M = (0.001, 0.0005, 0.0)
 METHODS = ("full_pose", "paper")
 
 
-def _start(name: str, *args: str, logs: Path) -> subprocess.Popen[bytes]:
-    with open(logs / f"{name}.log", "ab") as f:
-        return spawn(
-            [sys.executable, "-m", "bridgecam.common.cli", name, *args],
-            stdout=f,
-            stderr=subprocess.STDOUT,
-            env=subprocess_env(),
-        )
-
-
-def _sql(root: Path, stream: str, cols: str) -> list[tuple]:
-    try:
-        return duckdb.sql(
-            f"select {cols} from read_parquet('{root}/stream={stream}/**/*.parquet', hive_partitioning=true)"
-        ).fetchall()
-    except duckdb.Error:
-        return []
-
-
 def test_sigkill_of_compensate_past_the_cache_keeps_the_datum_and_a_still_target_within_2_sigma(
     router: RouterProcess, tmp_path: Path
 ) -> None:
@@ -72,8 +54,8 @@ def test_sigkill_of_compensate_past_the_cache_keeps_the_datum_and_a_still_target
     conn = ["--connect", router.endpoint]
     state = ["--state-dir", str(tmp_path / "compensate")]
     state_file = state_path(tmp_path / "compensate", cfg.bridge, cfg.camera.id)
-    store = _start("store", str(site_path), *conn, "--root", str(root), "--commit-s", "1", logs=logs)
-    comp = _start("compensate", str(site_path), *conn, *state, logs=logs)
+    store = start_cli("store", str(site_path), *conn, "--root", str(root), "--commit-s", "1", logs=logs)
+    comp = start_cli("compensate", str(site_path), *conn, *state, logs=logs)
     corners_w = world_corners(SLIDE)
     R, t = pose()
     rng = np.random.default_rng(5)
@@ -104,13 +86,13 @@ def test_sigkill_of_compensate_past_the_cache_keeps_the_datum_and_a_still_target
                     saved_before = state_file.read_bytes()
                     os.kill(comp.pid, signal.SIGKILL)  # a crash while records are in flight
                     comp.wait()
-                    comp = _start("compensate", str(site_path), *conn, *state, logs=logs)
+                    comp = start_cli("compensate", str(site_path), *conn, *state, logs=logs)
                 if KILL_AT < seq < KILL_AT + 50:
                     time.sleep(0.005)  # 50 frames published while compensate is down or starting
                 if seq == KILL_AT + 50:
                     assert det.wait_for_service("compensate")
             n_expected = N_FRAMES * 4 * len(METHODS)
-            assert wait_until(lambda: len(_sql(root, "displacements", "seq")) >= n_expected, 600.0)
+            assert wait_until(lambda: len(lake_rows(root, "displacements", "seq")) >= n_expected, 600.0)
             det.stop()
             worker.join(30)
     finally:
@@ -141,7 +123,7 @@ def test_sigkill_of_compensate_past_the_cache_keeps_the_datum_and_a_still_target
     assert state_file.read_bytes() == saved_before
     datum = read_state(state_file)["u1"]
     assert datum.seqs == tuple(range(10))
-    ev = _sql(root, "events", "kind, subject, message")
+    ev = lake_rows(root, "events", "kind, subject, message")
     kinds = [k for k, _, _ in ev]
     assert kinds.count("datum_set") == 1 and "reference_set" not in kinds and "rebaseline" not in kinds, kinds
     assert kinds.count("datum_loaded") >= 1  # the restart announced the datum it continues on
@@ -149,7 +131,7 @@ def test_sigkill_of_compensate_past_the_cache_keeps_the_datum_and_a_still_target
     np.testing.assert_array_equal(Datum.from_dict(json.loads(set_msg)).corners_xy_px, datum.corners_xy_px)
 
     # zero duplicates, zero gaps
-    rows = _sql(root, "displacements", "seq, target_id, unit_id, method")
+    rows = lake_rows(root, "displacements", "seq, target_id, unit_id, method")
     assert len(rows) == len(set(rows)) == N_FRAMES * 4 * len(METHODS)
     assert {r[0] for r in rows} == set(range(N_FRAMES))
 
@@ -188,7 +170,9 @@ def test_a_corrupt_state_file_waits_for_rebaseline_and_rebaseline_reports_the_ol
     state_file = state_path(state_dir, cfg.bridge, cfg.camera.id)
     state_dir.mkdir()
     state_file.write_text('{"version": 1, "units": ')  # a torn write of some other tool
-    comp = _start("compensate", str(site_path), "--connect", router.endpoint, "--state-dir", str(state_dir), logs=logs)
+    comp = start_cli(
+        "compensate", str(site_path), "--connect", router.endpoint, "--state-dir", str(state_dir), logs=logs
+    )
     keys = Keys(cfg.bridge, cfg.camera.id)
     events: list[m.Event] = []
     disp: dict[int, dict[str, float]] = {}

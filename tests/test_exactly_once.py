@@ -9,17 +9,15 @@ from __future__ import annotations
 import os
 import re
 import signal
-import subprocess
-import sys
 from pathlib import Path
 
 import duckdb
 import numpy as np
 import pytest
 from compensate_scene import SLIDE, observe, pose, site, world_corners
-from zenoh_fixtures import RouterProcess, client_config, subprocess_env, wait_until
+from zenoh_fixtures import RouterProcess, client_config, start_cli, wait_until
 
-from bridgecam.app.supervisor import spawn, terminate
+from bridgecam.app.supervisor import terminate
 from bridgecam.common.runtime import Service
 from bridgecam.schemas import messages as m
 from bridgecam.schemas.keys import Keys
@@ -32,16 +30,6 @@ KILL_AT = 1100  # published as fast as possible: compensate is hundreds of frame
 DOWN = CACHE + 200  # frames published while compensate is down: more than the cache holds
 N_FRAMES = KILL_AT + 1 + DOWN + 300
 METHODS = ("full_pose", "paper")
-
-
-def _start(name: str, *args: str, logs: Path) -> subprocess.Popen[bytes]:
-    with open(logs / f"{name}.log", "ab") as f:
-        return spawn(
-            [sys.executable, "-m", "bridgecam.common.cli", name, *args],
-            stdout=f,
-            stderr=subprocess.STDOUT,
-            env=subprocess_env(),
-        )
 
 
 def _rows(root: Path, stream: str) -> list[tuple]:
@@ -64,9 +52,9 @@ def test_sigkill_of_compensate_past_the_cache_stores_every_record_exactly_once(
     logs.mkdir()
     root = tmp_path / "store"
     conn = ["--connect", router.endpoint]
-    store = _start("store", str(site_path), *conn, "--root", str(root), "--commit-s", "1", logs=logs)
+    store = start_cli("store", str(site_path), *conn, "--root", str(root), "--commit-s", "1", logs=logs)
     state = ["--state-dir", str(tmp_path / "compensate")]
-    comp = _start("compensate", str(site_path), *conn, *state, logs=logs)
+    comp = start_cli("compensate", str(site_path), *conn, *state, logs=logs)
     corners_w = world_corners(SLIDE)
     R, t = pose()
     rng = np.random.default_rng(3)
@@ -83,7 +71,7 @@ def test_sigkill_of_compensate_past_the_cache_stores_every_record_exactly_once(
                     os.kill(comp.pid, signal.SIGKILL)  # a crash while records are in flight
                     comp.wait()
                 if seq == KILL_AT + DOWN:
-                    comp = _start("compensate", str(site_path), *conn, *state, logs=logs)
+                    comp = start_cli("compensate", str(site_path), *conn, *state, logs=logs)
                     assert det.wait_for_service("compensate")  # the restarted one (the old token is gone)
             n_expected = N_FRAMES * 4 * len(METHODS)
             assert wait_until(lambda: len(set(_rows(root, "displacements"))) >= n_expected, 300.0), len(

@@ -12,16 +12,15 @@ import os
 import re
 import signal
 import subprocess
-import sys
 from pathlib import Path
 
-import duckdb
 import numpy as np
 import pytest
 from compensate_scene import SLIDE, observe, pose, site, world_corners
-from zenoh_fixtures import RouterProcess, client_config, subprocess_env, wait_until
+from store_testdata import lake_rows
+from zenoh_fixtures import RouterProcess, client_config, start_cli, wait_until
 
-from bridgecam.app.supervisor import spawn, terminate
+from bridgecam.app.supervisor import terminate
 from bridgecam.common.history_client import history_replies
 from bridgecam.common.runtime import Service
 from bridgecam.schemas import messages as m
@@ -45,25 +44,6 @@ def _site(bridge: str, camera: str) -> SiteConfig:
     data["bridge"] = bridge
     data["camera"]["id"] = camera
     return parse_site(data)
-
-
-def _start(name: str, *args: str, logs: Path) -> subprocess.Popen[bytes]:
-    with open(logs / f"{name}.log", "ab") as f:
-        return spawn(
-            [sys.executable, "-m", "bridgecam.common.cli", name, *args],
-            stdout=f,
-            stderr=subprocess.STDOUT,
-            env=subprocess_env(),
-        )
-
-
-def _sql(root: Path, stream: str, cols: str) -> list[tuple]:
-    try:
-        return duckdb.sql(
-            f"select {cols} from read_parquet('{root}/stream={stream}/**/*.parquet', hive_partitioning=true)"
-        ).fetchall()
-    except duckdb.Error:
-        return []
 
 
 def _wait_tokens(det: Service, name: str, keys: list[Keys], proc: subprocess.Popen[bytes], logs: Path) -> None:
@@ -92,9 +72,9 @@ def test_one_compensate_and_one_store_serve_three_cameras_exactly_once_across_a_
     conn = ["--connect", router.endpoint]
     first, *rest = sorted(sites_dir.glob("*.toml"))
     # both ways of naming the sites: the store gets a folder, compensate files and a folder with the same files
-    store = _start("store", "--sites", str(sites_dir), *conn, "--root", str(root), "--commit-s", "1", logs=logs)
+    store = start_cli("store", "--sites", str(sites_dir), *conn, "--root", str(root), "--commit-s", "1", logs=logs)
     comp_args = [str(first), "--sites", str(sites_dir), *conn, "--state-dir", str(state_dir)]
-    comp = _start("compensate", *[str(p) for p in rest], *comp_args, logs=logs)
+    comp = start_cli("compensate", *[str(p) for p in rest], *comp_args, logs=logs)
     corners_w = world_corners(SLIDE)
     R, t = pose()
     rng = np.random.default_rng(5)
@@ -121,7 +101,7 @@ def test_one_compensate_and_one_store_serve_three_cameras_exactly_once_across_a_
             comp.wait()
             for cam in CAMERAS:
                 publish(cam, DOWN[cam])
-            comp = _start("compensate", *[str(p) for p in rest], *comp_args, logs=logs)
+            comp = start_cli("compensate", *[str(p) for p in rest], *comp_args, logs=logs)
             _wait_tokens(det, "compensate", keys, comp, logs)  # the restarted one's (the old ones are gone)
             for _ in range(AFTER // 10):
                 for cam in CAMERAS:
@@ -129,7 +109,7 @@ def test_one_compensate_and_one_store_serve_three_cameras_exactly_once_across_a_
             n_expected = sum(_n_frames(c) for c in CAMERAS) * TARGETS * len(METHODS)
 
             def stored() -> int:
-                return len(set(_sql(root, "displacements", "bridge, camera, seq, target_id, method")))
+                return len(set(lake_rows(root, "displacements", "bridge, camera, seq, target_id, method")))
 
             assert wait_until(lambda: stored() >= n_expected, 400.0), (stored(), n_expected)
             # the history query of each camera answers with that camera's rows only
@@ -141,13 +121,13 @@ def test_one_compensate_and_one_store_serve_three_cameras_exactly_once_across_a_
     finally:
         terminate(comp, 60.0, "compensate")
         assert terminate(store, 60.0, "store") == 0, (logs / "store.log").read_text()[-3000:]
-    rows = _sql(root, "displacements", "bridge, camera, seq, target_id, unit_id, method")
+    rows = lake_rows(root, "displacements", "bridge, camera, seq, target_id, unit_id, method")
     assert len(rows) == len(set(rows)) == n_expected  # zero duplicates
     for cam in CAMERAS:
         mine = [r for r in rows if (r[0], r[1]) == cam]
         assert len(mine) == _n_frames(cam) * TARGETS * len(METHODS), cam
         assert {r[2] for r in mine} == set(range(_n_frames(cam))), cam  # zero gaps
-    corners = _sql(root, "corners", "bridge, camera, seq, target_id")
+    corners = lake_rows(root, "corners", "bridge, camera, seq, target_id")
     assert len(corners) == len(set(corners)) == sum(_n_frames(c) for c in CAMERAS) * TARGETS
     # each camera's own state files, its health records and events on its own keys
     for b, c in CAMERAS:
@@ -155,9 +135,9 @@ def test_one_compensate_and_one_store_serve_three_cameras_exactly_once_across_a_
         assert datum
         progress = json.loads((state_dir / f"progress-{b}-{c}.json").read_text())
         assert progress["seq"] == _n_frames((b, c)) - 1  # a clean stop writes the last frame handled
-    health = set(_sql(root, "health", "bridge, camera, service"))
+    health = set(lake_rows(root, "health", "bridge, camera, service"))
     assert {(b, c, s) for b, c in CAMERAS for s in ("compensate", "store")} <= health
-    events = set(_sql(root, "events", "bridge, camera, kind"))
+    events = set(lake_rows(root, "events", "bridge, camera, kind"))
     assert {(b, c, "datum_set") for b, c in CAMERAS} <= events, events
     assert not {e for e in events if e[2] == "resume_gap"}
     # the camera whose outage outran the cache was caught up from the store, the others from the cache alone
@@ -190,8 +170,8 @@ def test_one_detect_measures_two_cameras_regions_each_on_its_own_keys(router: Ro
     logs.mkdir()
     root = tmp_path / "store"
     conn = ["--connect", router.endpoint]
-    store = _start("store", "--sites", str(sites_dir), *conn, "--root", str(root), "--commit-s", "1", logs=logs)
-    detect = _start("detect", "--sites", str(sites_dir), *conn, logs=logs)
+    store = start_cli("store", "--sites", str(sites_dir), *conn, "--root", str(root), "--commit-s", "1", logs=logs)
+    detect = start_cli("detect", "--sites", str(sites_dir), *conn, logs=logs)
     captures: list[subprocess.Popen[bytes]] = []
     keys = [Keys(*c) for c in cams]
     try:
@@ -199,12 +179,12 @@ def test_one_detect_measures_two_cameras_regions_each_on_its_own_keys(router: Ro
             _wait_tokens(w, "store", keys, store, logs)
             _wait_tokens(w, "detect", keys, detect, logs)
         for b, _ in cams:
-            captures.append(_start("capture", str(sites_dir / f"{b}.toml"), *conn, "--roi", logs=logs))
+            captures.append(start_cli("capture", str(sites_dir / f"{b}.toml"), *conn, "--roi", logs=logs))
         for cap in captures:
             assert cap.wait(timeout=600) == 0, (logs / "capture.log").read_text()[-3000:]
 
         def stored() -> int:
-            return len(set(_sql(root, "corners", "bridge, camera, seq, target_id")))
+            return len(set(lake_rows(root, "corners", "bridge, camera, seq, target_id")))
 
         assert wait_until(lambda: stored() >= len(cams) * n * n_targets, 300.0), stored()
     finally:
@@ -212,11 +192,11 @@ def test_one_detect_measures_two_cameras_regions_each_on_its_own_keys(router: Ro
             terminate(cap, 30.0, "capture")
         assert terminate(detect, 60.0, "detect") == 0, (logs / "detect.log").read_text()[-3000:]
         assert terminate(store, 60.0, "store") == 0, (logs / "store.log").read_text()[-3000:]
-    rows = _sql(root, "corners", "bridge, camera, seq, target_id, status")
+    rows = lake_rows(root, "corners", "bridge, camera, seq, target_id, status")
     assert len(rows) == len({r[:4] for r in rows}) == len(cams) * n * n_targets  # once each
     for b, c in cams:
         mine = [r for r in rows if (r[0], r[1]) == (b, c)]
         assert {r[2] for r in mine} == set(range(n)), (b, c)
         assert sum(1 for r in mine if r[4] == 0) >= n_targets * (n - 1), (b, c)  # measured, not only lost
-    health = set(_sql(root, "health", "bridge, camera, service"))
+    health = set(lake_rows(root, "health", "bridge, camera, service"))
     assert {(b, c, "detect") for b, c in cams} <= health

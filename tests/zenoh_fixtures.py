@@ -63,6 +63,17 @@ def wait_until(pred: Callable[[], bool], timeout_s: float = 120.0, step_s: float
     return pred()
 
 
+def start_cli(name: str, *args: str, logs: Path) -> subprocess.Popen[bytes]:
+    """``bridgecam NAME ARGS...`` as a real process, its output appended to ``logs/NAME.log``."""
+    with open(logs / f"{name}.log", "ab") as f:
+        return spawn(
+            [sys.executable, "-m", "bridgecam.common.cli", name, *args],
+            stdout=f,
+            stderr=subprocess.STDOUT,
+            env=subprocess_env(),
+        )
+
+
 def client_config(endpoint: str, **flags: object) -> zenoh.Config:
     """A client config connecting to ``endpoint`` with the bridgecam defaults (no scouting, SHM on)."""
     return zenoh_config({"connect": [endpoint], **flags}, env={})
